@@ -1,0 +1,453 @@
+"""The wire protocol between the runtime and a robot driver.
+
+Every message is a compact little-endian binary record behind an 8-byte header; the
+byte-by-byte layout and the key expressions are documented in docs/protocol.md, which is
+the reference for writing a driver in another language. No pickle, no JSON for the
+high-rate streams.
+
+Header (8 bytes): magic b"CV", version (u8), message type (u8), payload length (u32).
+Decoding anything malformed (truncated, wrong magic, version, type or size, non-finite
+numbers where they are not allowed) raises :class:`ProtocolError` and nothing else.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import re
+import struct
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+VERSION = 1
+MAGIC = b"CV"
+N_JOINTS = 7
+
+_HEADER = struct.Struct("<2sBBI")
+HEADER_SIZE = _HEADER.size  # 8
+
+
+class ProtocolError(ValueError):
+    """Bytes that are not a valid message of the expected kind."""
+
+
+class MessageType(enum.IntEnum):
+    JOINT_STATE = 1
+    JOINT_VELOCITY_COMMAND = 2
+    CAMERA_FRAME = 3
+    DRIVER_STATUS = 4
+    RESET_REQUEST = 5
+    RESET_REPLY = 6
+
+
+class Encoding(enum.IntEnum):
+    """Pixel encodings of a camera frame; the value is the wire code."""
+
+    RGB8 = 1
+    BGR8 = 2
+    MONO8 = 3
+
+    @property
+    def channels(self) -> int:
+        return 1 if self is Encoding.MONO8 else 3
+
+
+class DriverMode(enum.IntEnum):
+    IDLE = 0  # no command received since start or reset; holding still
+    RUNNING = 1  # following fresh commands
+    STOPPING = 2  # watchdog tripped, ramping to zero velocity under the jerk limits
+    STOPPED = 3  # at rest after a watchdog stop; the next fresh command resumes
+    FAULT = 4  # an error the driver cannot recover from by itself; see last_error
+
+
+# ---------------------------------------------------------------- key expressions
+
+_ROBOT_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Zenoh key expressions for one robot, all under ``civil/<robot>/``."""
+
+    robot: str = "franka"
+
+    def __post_init__(self) -> None:
+        if not _ROBOT_NAME.match(self.robot):
+            raise ValueError(
+                f"Keys.robot must match [A-Za-z0-9_-]{{1,64}}, got {self.robot!r}"
+            )
+
+    @property
+    def prefix(self) -> str:
+        return f"civil/{self.robot}"
+
+    @property
+    def state(self) -> str:
+        return f"{self.prefix}/state"
+
+    @property
+    def command(self) -> str:
+        return f"{self.prefix}/command"
+
+    @property
+    def status(self) -> str:
+        return f"{self.prefix}/status"
+
+    @property
+    def reset(self) -> str:
+        return f"{self.prefix}/reset"
+
+    @property
+    def alive(self) -> str:
+        """Liveliness token the driver holds while it runs."""
+        return f"{self.prefix}/alive"
+
+    def camera(self, name: str) -> str:
+        if not _ROBOT_NAME.match(name):
+            raise ValueError(f"camera name must match [A-Za-z0-9_-]{{1,64}}, got {name!r}")
+        return f"{self.prefix}/camera/{name}"
+
+    @property
+    def cameras(self) -> str:
+        """Wildcard matching every camera stream."""
+        return f"{self.prefix}/camera/*"
+
+
+# ---------------------------------------------------------------- framing helpers
+
+
+def _frame(kind: MessageType, payload: bytes) -> bytes:
+    return _HEADER.pack(MAGIC, VERSION, int(kind), len(payload)) + payload
+
+
+def peek_type(data: bytes | memoryview) -> MessageType:
+    """Check the header of ``data`` and return its message type."""
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError(f"message truncated: {len(data)} bytes, header needs {HEADER_SIZE}")
+    magic, version, kind, length = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError(f"bad magic {magic!r}, expected {MAGIC!r}")
+    if version != VERSION:
+        raise ProtocolError(f"protocol version {version}, this side speaks {VERSION}")
+    if length != len(data) - HEADER_SIZE:
+        raise ProtocolError(
+            f"payload length field says {length} bytes, message carries {len(data) - HEADER_SIZE}"
+        )
+    try:
+        return MessageType(kind)
+    except ValueError:
+        raise ProtocolError(f"unknown message type {kind}") from None
+
+
+def _payload(data: bytes, kind: MessageType) -> memoryview:
+    got = peek_type(data)
+    if got is not kind:
+        raise ProtocolError(f"expected a {kind.name} message, got {got.name}")
+    return memoryview(data)[HEADER_SIZE:]
+
+
+def _fixed(payload: memoryview, layout: struct.Struct, kind: MessageType) -> tuple:
+    if len(payload) != layout.size:
+        raise ProtocolError(
+            f"{kind.name} payload must be {layout.size} bytes, got {len(payload)}"
+        )
+    return layout.unpack(payload)
+
+
+def _finite(values: np.ndarray, what: str) -> np.ndarray:
+    if not np.all(np.isfinite(values)):
+        raise ProtocolError(f"{what} contains NaN or inf")
+    return values
+
+
+def _text(raw: bytes | memoryview, what: str) -> str:
+    try:
+        return bytes(raw).decode("utf-8")
+    except UnicodeDecodeError:
+        raise ProtocolError(f"{what} is not valid UTF-8") from None
+
+
+def _vec(values: object, what: str) -> np.ndarray:
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    if a.shape != (N_JOINTS,):
+        raise ValueError(f"{what} must have {N_JOINTS} values, got {a.shape}")
+    a.setflags(write=False)
+    return a
+
+
+# ---------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, eq=False)
+class JointState:
+    """Measured arm state, published by the driver at 100 Hz or more."""
+
+    seq: int
+    time: float  # driver clock, s (Unix time)
+    q: np.ndarray  # (7,) joint positions, rad
+    dq: np.ndarray  # (7,) joint velocities, rad/s
+    gripper_width: float  # distance between the fingers, m
+
+    _LAYOUT: ClassVar[struct.Struct] = struct.Struct("<Qd7d7dd")
+    KIND: ClassVar[MessageType] = MessageType.JOINT_STATE
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", _vec(self.q, "JointState.q"))
+        object.__setattr__(self, "dq", _vec(self.dq, "JointState.dq"))
+
+    def encode(self) -> bytes:
+        return _frame(
+            self.KIND,
+            self._LAYOUT.pack(self.seq, self.time, *self.q, *self.dq, self.gripper_width),
+        )
+
+    @classmethod
+    def decode(cls, data: bytes) -> JointState:
+        v = _fixed(_payload(data, cls.KIND), cls._LAYOUT, cls.KIND)
+        q = _finite(np.array(v[2:9]), "JointState.q")
+        dq = _finite(np.array(v[9:16]), "JointState.dq")
+        if not (math.isfinite(v[1]) and math.isfinite(v[16])):
+            raise ProtocolError("JointState time or gripper width is NaN or inf")
+        return cls(seq=v[0], time=v[1], q=q, dq=dq, gripper_width=v[16])
+
+
+@dataclass(frozen=True, eq=False)
+class JointVelocityCommand:
+    """Joint-velocity target for the arm, valid for ``ttl`` seconds after ``time``.
+
+    A driver that receives nothing newer before the time-to-live runs out ramps the arm
+    to zero velocity under the jerk limits.
+    """
+
+    seq: int
+    time: float  # sender clock when sent, s (Unix time)
+    ttl: float  # time-to-live, s
+    dq: np.ndarray  # (7,) joint velocities, rad/s
+    gripper: float  # 0.0 = open, 1.0 = closed; the driver closes above 0.5
+
+    _LAYOUT: ClassVar[struct.Struct] = struct.Struct("<Qdd7dd")
+    KIND: ClassVar[MessageType] = MessageType.JOINT_VELOCITY_COMMAND
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "dq", _vec(self.dq, "JointVelocityCommand.dq"))
+
+    def encode(self) -> bytes:
+        return _frame(
+            self.KIND, self._LAYOUT.pack(self.seq, self.time, self.ttl, *self.dq, self.gripper)
+        )
+
+    @classmethod
+    def decode(cls, data: bytes) -> JointVelocityCommand:
+        v = _fixed(_payload(data, cls.KIND), cls._LAYOUT, cls.KIND)
+        dq = _finite(np.array(v[3:10]), "JointVelocityCommand.dq")
+        if not all(math.isfinite(x) for x in (v[1], v[2], v[10])):
+            raise ProtocolError("JointVelocityCommand time, ttl or gripper is NaN or inf")
+        if v[2] <= 0.0:
+            raise ProtocolError(f"JointVelocityCommand ttl must be positive, got {v[2]}")
+        return cls(seq=v[0], time=v[1], ttl=v[2], dq=dq, gripper=v[10])
+
+
+@dataclass(frozen=True, eq=False)
+class CameraFrame:
+    """One image from a named camera, row-major, height x width x channels."""
+
+    seq: int
+    capture_time: float  # clock of the capturing side when the image was taken, s
+    camera: str
+    encoding: Encoding
+    pixels: np.ndarray  # (H, W, C) uint8, or (H, W) for mono8
+
+    _LAYOUT: ClassVar[struct.Struct] = struct.Struct("<QdHHBB")
+    KIND: ClassVar[MessageType] = MessageType.CAMERA_FRAME
+
+    @property
+    def width(self) -> int:
+        return int(self.pixels.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.pixels.shape[0])
+
+    def encode(self) -> bytes:
+        name = self.camera.encode("utf-8")
+        if not 0 < len(name) < 256:
+            raise ValueError(f"camera name must be 1..255 bytes, got {len(name)}")
+        pixels = np.ascontiguousarray(self.pixels, dtype=np.uint8)
+        expected = (self.height, self.width) + (
+            (self.encoding.channels,) if self.encoding.channels > 1 else ()
+        )
+        if pixels.shape != expected:
+            raise ValueError(f"pixels shape {pixels.shape} does not fit {self.encoding.name}")
+        head = self._LAYOUT.pack(
+            self.seq, self.capture_time, self.width, self.height, int(self.encoding), len(name)
+        )
+        return _frame(self.KIND, head + name + pixels.tobytes())
+
+    @classmethod
+    def decode(cls, data: bytes) -> CameraFrame:
+        payload = _payload(data, cls.KIND)
+        if len(payload) < cls._LAYOUT.size:
+            raise ProtocolError(f"CAMERA_FRAME payload truncated: {len(payload)} bytes")
+        seq, t, width, height, code, name_len = cls._LAYOUT.unpack_from(payload)
+        try:
+            encoding = Encoding(code)
+        except ValueError:
+            raise ProtocolError(f"unknown pixel encoding {code}") from None
+        if not math.isfinite(t):
+            raise ProtocolError("CAMERA_FRAME capture time is NaN or inf")
+        if name_len == 0:
+            raise ProtocolError("CAMERA_FRAME camera name is empty")
+        start = cls._LAYOUT.size + name_len
+        n_pixels = width * height * encoding.channels
+        if len(payload) != start + n_pixels:
+            raise ProtocolError(
+                f"CAMERA_FRAME of {width}x{height} {encoding.name} needs {n_pixels} pixel bytes, "
+                f"got {len(payload) - start}"
+            )
+        if width == 0 or height == 0:
+            raise ProtocolError(f"CAMERA_FRAME has an empty image ({width}x{height})")
+        name = _text(payload[cls._LAYOUT.size : start], "camera name")
+        shape = (height, width) + ((encoding.channels,) if encoding.channels > 1 else ())
+        pixels = np.frombuffer(payload[start:], dtype=np.uint8).reshape(shape)
+        return cls(seq=seq, capture_time=t, camera=name, encoding=encoding, pixels=pixels)
+
+
+@dataclass(frozen=True)
+class DriverStatus:
+    """The driver's state of mind, published when it changes and at least at 10 Hz."""
+
+    seq: int
+    time: float  # driver clock, s (Unix time)
+    mode: DriverMode
+    watchdog_tripped: bool  # the last stop was the command watchdog's
+    success: bool  # the loaded scene's task is solved (False where the scene has no task)
+    episode: int  # number of resets answered since the driver started
+    last_error: str = ""
+
+    _LAYOUT: ClassVar[struct.Struct] = struct.Struct("<QdBBBxIH")
+    KIND: ClassVar[MessageType] = MessageType.DRIVER_STATUS
+
+    def encode(self) -> bytes:
+        err = self.last_error.encode("utf-8")[:65535]
+        head = self._LAYOUT.pack(
+            self.seq,
+            self.time,
+            int(self.mode),
+            int(self.watchdog_tripped),
+            int(self.success),
+            self.episode,
+            len(err),
+        )
+        return _frame(self.KIND, head + err)
+
+    @classmethod
+    def decode(cls, data: bytes) -> DriverStatus:
+        payload = _payload(data, cls.KIND)
+        if len(payload) < cls._LAYOUT.size:
+            raise ProtocolError(f"DRIVER_STATUS payload truncated: {len(payload)} bytes")
+        seq, t, mode, tripped, success, episode, err_len = cls._LAYOUT.unpack_from(payload)
+        if len(payload) != cls._LAYOUT.size + err_len:
+            raise ProtocolError(
+                f"DRIVER_STATUS error text is {len(payload) - cls._LAYOUT.size} bytes, "
+                f"length field says {err_len}"
+            )
+        try:
+            mode = DriverMode(mode)
+        except ValueError:
+            raise ProtocolError(f"unknown driver mode {mode}") from None
+        if tripped > 1 or success > 1:
+            raise ProtocolError("DRIVER_STATUS flags must be 0 or 1")
+        if not math.isfinite(t):
+            raise ProtocolError("DRIVER_STATUS time is NaN or inf")
+        return cls(
+            seq=seq,
+            time=t,
+            mode=mode,
+            watchdog_tripped=bool(tripped),
+            success=bool(success),
+            episode=episode,
+            last_error=_text(payload[cls._LAYOUT.size :], "last_error"),
+        )
+
+
+@dataclass(frozen=True)
+class ResetRequest:
+    """Query payload for ``civil/<robot>/reset``: put the arm at home and load a scene.
+
+    ``scene`` is a JSON document (UTF-8) that the driver understands; an empty string
+    asks for the driver's default scene.
+    """
+
+    seq: int
+    scene: str = ""
+
+    _LAYOUT: ClassVar[struct.Struct] = struct.Struct("<Q")
+    KIND: ClassVar[MessageType] = MessageType.RESET_REQUEST
+
+    def encode(self) -> bytes:
+        return _frame(self.KIND, self._LAYOUT.pack(self.seq) + self.scene.encode("utf-8"))
+
+    @classmethod
+    def decode(cls, data: bytes) -> ResetRequest:
+        payload = _payload(data, cls.KIND)
+        if len(payload) < cls._LAYOUT.size:
+            raise ProtocolError(f"RESET_REQUEST payload truncated: {len(payload)} bytes")
+        (seq,) = cls._LAYOUT.unpack_from(payload)
+        return cls(seq=seq, scene=_text(payload[cls._LAYOUT.size :], "scene"))
+
+
+@dataclass(frozen=True)
+class ResetReply:
+    """Reply to a reset query: whether the scene was loaded, and the new episode number."""
+
+    seq: int  # the request's seq
+    ok: bool
+    episode: int
+    message: str = ""
+
+    _LAYOUT: ClassVar[struct.Struct] = struct.Struct("<QBxxxI")
+    KIND: ClassVar[MessageType] = MessageType.RESET_REPLY
+
+    def encode(self) -> bytes:
+        head = self._LAYOUT.pack(self.seq, int(self.ok), self.episode)
+        return _frame(self.KIND, head + self.message.encode("utf-8"))
+
+    @classmethod
+    def decode(cls, data: bytes) -> ResetReply:
+        payload = _payload(data, cls.KIND)
+        if len(payload) < cls._LAYOUT.size:
+            raise ProtocolError(f"RESET_REPLY payload truncated: {len(payload)} bytes")
+        seq, ok, episode = cls._LAYOUT.unpack_from(payload)
+        if ok > 1:
+            raise ProtocolError("RESET_REPLY ok flag must be 0 or 1")
+        return cls(
+            seq=seq,
+            ok=bool(ok),
+            episode=episode,
+            message=_text(payload[cls._LAYOUT.size :], "message"),
+        )
+
+
+Message = JointState | JointVelocityCommand | CameraFrame | DriverStatus | ResetRequest | ResetReply
+
+_DECODERS: dict[MessageType, type] = {
+    m.KIND: m
+    for m in (JointState, JointVelocityCommand, CameraFrame, DriverStatus, ResetRequest, ResetReply)
+}
+
+
+def decode(data: bytes) -> Message:
+    """Decode any message by the type in its header."""
+    kind = peek_type(data)
+    return _DECODERS[kind].decode(data)
+
+
+@dataclass
+class DecodeCounter:
+    """Counts what a subscriber received and what it dropped as malformed."""
+
+    received: int = 0
+    dropped: int = 0
+    last_error: str = field(default="")

@@ -1,0 +1,1 @@
+"""The PyBullet Franka Panda driver, its scenes and tasks, and data collection."""

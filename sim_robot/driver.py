@@ -1,0 +1,399 @@
+"""The PyBullet Franka Panda driver: physics in real time, spoken to over Zenoh.
+
+Threads and processes, and who owns what:
+- the physics loop (the caller of :meth:`SimDriver.run`) owns the PyBullet client: it
+  steps at 240 Hz, applies commands, runs the watchdog, serves resets and publishes the
+  joint states and status;
+- Zenoh's threads decode commands and reset queries and hand them to the physics loop;
+- a camera thread asks the physics loop for a pose snapshot at the camera rate, has the
+  render process (``renderer.py``) draw it, and publishes the frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+import zenoh
+
+from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits
+from civil.runtime.protocol import (
+    CameraFrame,
+    DriverMode,
+    DriverStatus,
+    Encoding,
+    JointState,
+    JointVelocityCommand,
+    Keys,
+    ProtocolError,
+    ResetReply,
+    ResetRequest,
+)
+from civil.runtime.smoothing import VelocityTracker
+from civil.runtime.transport import Latest, ZenohSettings, open_listening_session
+from civil.sim_robot.renderer import CAMERAS, RenderProcess
+from civil.sim_robot.scene import Scene, SceneError, default_scene
+from civil.sim_robot.world import (
+    ARM_JOINTS,
+    ARM_TORQUE_NM,
+    FINGER_FORCE_N,
+    FINGER_JOINTS,
+    FINGER_OPEN_M,
+    HOME_Q,
+    PHYSICS_HZ,
+    World,
+)
+
+log = logging.getLogger(__name__)
+
+REST_VELOCITY = 1e-3  # rad/s: below this on every joint the arm counts as at rest
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    robot: str = "franka"
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    physics_hz: float = PHYSICS_HZ
+    state_hz: float = 120.0
+    status_hz: float = 10.0
+    camera_hz: float = 10.0
+    cameras: bool = True
+    gui: bool = False
+    limits: JointLimits = FRANKA
+
+    def __post_init__(self) -> None:
+        Keys(self.robot)  # validates the name
+        for name in ("physics_hz", "state_hz", "status_hz", "camera_hz"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"DriverConfig.{name} must be a positive number, got {value!r}")
+        if self.state_hz > self.physics_hz:
+            raise ValueError(
+                f"DriverConfig.state_hz ({self.state_hz}) cannot exceed physics_hz ({self.physics_hz})"
+            )
+
+
+@dataclass
+class DriverStats:
+    ticks: int = 0
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    overruns: int = 0  # physics ticks that started late by more than one period
+    states_published: int = 0
+    frames_published: int = 0
+    commands_received: int = 0
+    commands_dropped: int = 0
+    resets: int = 0
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+
+@dataclass
+class _Reset:
+    scene: Scene
+    done: threading.Event = field(default_factory=threading.Event)
+    episode: int = 0
+
+
+@dataclass
+class _Snapshot:
+    done: threading.Event = field(default_factory=threading.Event)
+    time: float = 0.0
+    poses: np.ndarray | None = None
+    scene: Scene | None = None
+    scene_version: int = 0
+
+
+class SimDriver:
+    """A simulated Franka behind the wire protocol. Create, then :meth:`run` until ``stop``."""
+
+    def __init__(
+        self,
+        config: DriverConfig,
+        scene: Scene | None = None,
+        success: Callable[[World], bool] | None = None,
+    ) -> None:
+        self.config = config
+        self.keys = Keys(config.robot)
+        self.stats = DriverStats()
+        self._success_fn = success
+        self._stop = threading.Event()
+        self._requests: queue.SimpleQueue[_Reset | _Snapshot] = queue.SimpleQueue()
+        self._dt = 1.0 / config.physics_hz
+        self._client = pb.connect(pb.GUI if config.gui else pb.DIRECT)
+        self.world = World.create(self._client, scene or default_scene())
+        pb.setTimeStep(self._dt, physicsClientId=self._client)
+        for j in FINGER_JOINTS:
+            pb.changeDynamics(self.world.robot, j, lateralFriction=1.5, physicsClientId=self._client)
+        self._tracker = VelocityTracker(self._dt, config.limits)
+        self._mode = DriverMode.IDLE
+        self._tripped = False
+        self._last_error = ""
+        self._episode = 0
+        self._scene_version = 0
+        self._gripper_closed = False
+        self._last_cmd_seq = -1
+        self._cmd: JointVelocityCommand | None = None
+        self._cmd_received = 0.0
+        self._state_seq = 0
+        self._status_seq = 0
+
+        self._session = open_listening_session(config.zenoh)
+        self._state_pub = self._session.declare_publisher(
+            self.keys.state, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._status_pub = self._session.declare_publisher(self.keys.status)
+        self._frame_pubs = {
+            cam.name: self._session.declare_publisher(
+                self.keys.camera(cam.name), congestion_control=zenoh.CongestionControl.DROP
+            )
+            for cam in CAMERAS
+        }
+        self._commands = Latest(self._session, self.keys.command, JointVelocityCommand.decode)
+        self._reset_q = self._session.declare_queryable(self.keys.reset, self._on_reset)
+        self._alive = self._session.liveliness().declare_token(self.keys.alive)
+        self._render: RenderProcess | None = None
+        self._camera_thread: threading.Thread | None = None
+        if config.cameras:
+            self._render = RenderProcess(self.world.scene)
+            self._camera_thread = threading.Thread(target=self._camera_loop, name="civil-cameras", daemon=True)
+
+    # ------------------------------------------------------------ public
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return; safe from signal handlers and other threads."""
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None) -> DriverStats:
+        """Step physics in real time until :meth:`stop` (or ``duration_s`` of wall time)."""
+        if self._camera_thread is not None:
+            self._camera_thread.start()
+        start = time.perf_counter()
+        next_tick = start
+        next_state = next_status = 0.0
+        try:
+            while not self._stop.is_set():
+                now = time.perf_counter()
+                if duration_s is not None and now - start >= duration_s:
+                    break
+                self._serve_requests()
+                self._step()
+                sim_t = self.stats.sim_time_s
+                if sim_t >= next_state:
+                    self._publish_state()
+                    next_state += 1.0 / self.config.state_hz
+                if sim_t >= next_status:
+                    self._publish_status()
+                    next_status += 1.0 / self.config.status_hz
+                next_tick += self._dt
+                delay = next_tick - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -self._dt:
+                    self.stats.overruns += 1
+                    if delay < -0.25:  # far behind (debugger, suspended): do not catch up
+                        next_tick = time.perf_counter()
+        finally:
+            self.stats.wall_time_s = time.perf_counter() - start
+            self._stop.set()
+        return self.stats
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._camera_thread is not None and self._camera_thread.is_alive():
+            self._camera_thread.join(timeout=0.5)
+        if self._render is not None:
+            self._render.close()
+        counter = self._commands.counter
+        self.stats.commands_received = counter.received
+        self.stats.commands_dropped = counter.dropped
+        for closer in (self._alive.undeclare, self._reset_q.undeclare, self._commands.close):
+            try:
+                closer()
+            except zenoh.ZError:
+                pass
+        self._session.close()
+        pb.disconnect(self._client)
+
+    # ------------------------------------------------------------ physics thread
+
+    def _step(self) -> None:
+        q, _, _ = self.world.joint_state()
+        target = self._command_target()
+        v = self._tracker.step(target, q).velocity
+        if self._mode is DriverMode.STOPPING and np.all(np.abs(v) < REST_VELOCITY):
+            self._set_mode(DriverMode.STOPPED)
+        pb.setJointMotorControlArray(
+            self.world.robot,
+            ARM_JOINTS,
+            pb.VELOCITY_CONTROL,
+            targetVelocities=v.tolist(),
+            forces=ARM_TORQUE_NM,
+            physicsClientId=self._client,
+        )
+        width = 0.0 if self._gripper_closed else FINGER_OPEN_M
+        pb.setJointMotorControlArray(
+            self.world.robot,
+            FINGER_JOINTS,
+            pb.POSITION_CONTROL,
+            targetPositions=[width, width],
+            forces=[FINGER_FORCE_N, FINGER_FORCE_N],
+            physicsClientId=self._client,
+        )
+        pb.stepSimulation(physicsClientId=self._client)
+        self.stats.ticks += 1
+        self.stats.sim_time_s += self._dt
+
+    def _command_target(self) -> np.ndarray:
+        """The joint-velocity target for this tick: the fresh command's, or zero."""
+        cmd, received = self._commands.get()
+        if cmd is not None and received > self._cmd_received:
+            # Out-of-order commands are ignored, unless the stream had gone stale (a restart).
+            stale = self._cmd is None or time.monotonic() - self._cmd_received > self._cmd.ttl
+            if cmd.seq > self._last_cmd_seq or stale:
+                self._cmd, self._cmd_received, self._last_cmd_seq = cmd, received, cmd.seq
+        if self._cmd is None:
+            return np.zeros(N_JOINTS)
+        fresh = time.monotonic() - self._cmd_received <= self._cmd.ttl
+        if not fresh:
+            if self._mode is DriverMode.RUNNING:
+                log.info("command watchdog: no command for %.0f ms, stopping", self._cmd.ttl * 1e3)
+                self._tripped = True
+                self._set_mode(DriverMode.STOPPING)
+            return np.zeros(N_JOINTS)
+        if self._mode is not DriverMode.RUNNING:
+            self._tripped = False
+            self._set_mode(DriverMode.RUNNING)
+        self._gripper_closed = self._cmd.gripper > 0.5
+        return np.clip(self._cmd.dq, -self.config.limits.dq_max, self.config.limits.dq_max)
+
+    def _set_mode(self, mode: DriverMode) -> None:
+        if mode is not self._mode:
+            self._mode = mode
+            self._publish_status()
+
+    def _serve_requests(self) -> None:
+        while True:
+            try:
+                req = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(req, _Reset):
+                self._do_reset(req)
+            else:
+                req.time = time.time()
+                req.poses = self.world.poses()
+                req.scene = self.world.scene
+                req.scene_version = self._scene_version
+                req.done.set()
+
+    def _do_reset(self, req: _Reset) -> None:
+        self.world.load_scene(req.scene)
+        self.world.reset_arm(HOME_Q, gripper_open=True)
+        pb.setJointMotorControlArray(
+            self.world.robot,
+            ARM_JOINTS,
+            pb.VELOCITY_CONTROL,
+            targetVelocities=[0.0] * N_JOINTS,
+            forces=ARM_TORQUE_NM,
+            physicsClientId=self._client,
+        )
+        self._tracker.reset(np.zeros(N_JOINTS))
+        self._cmd = None
+        self._last_cmd_seq = -1
+        self._gripper_closed = False
+        self._tripped = False
+        self._episode += 1
+        self._scene_version += 1
+        self.stats.resets += 1
+        self._mode = DriverMode.IDLE
+        req.episode = self._episode
+        req.done.set()
+        self._publish_status()
+
+    def _publish_state(self) -> None:
+        q, dq, width = self.world.joint_state()
+        self._state_seq += 1
+        msg = JointState(seq=self._state_seq, time=time.time(), q=q, dq=dq, gripper_width=width)
+        self._state_pub.put(msg.encode())
+        self.stats.states_published += 1
+
+    def _publish_status(self) -> None:
+        success = bool(self._success_fn(self.world)) if self._success_fn is not None else False
+        self._status_seq += 1
+        msg = DriverStatus(
+            seq=self._status_seq,
+            time=time.time(),
+            mode=self._mode,
+            watchdog_tripped=self._tripped,
+            success=success,
+            episode=self._episode,
+            last_error=self._last_error,
+        )
+        self._status_pub.put(msg.encode())
+
+    # ------------------------------------------------------------ Zenoh threads
+
+    def _on_reset(self, query: zenoh.Query) -> None:
+        seq = 0
+        try:
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            request = ResetRequest.decode(raw)
+            seq = request.seq
+            scene = Scene.from_json(request.scene) if request.scene else default_scene()
+        except (ProtocolError, SceneError) as exc:
+            query.reply(query.key_expr, ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode())
+            return
+        job = _Reset(scene)
+        self._requests.put(job)
+        if not job.done.wait(timeout=5.0):
+            reply = ResetReply(seq=seq, ok=False, episode=self._episode, message="driver did not reset in 5 s")
+        else:
+            reply = ResetReply(seq=seq, ok=True, episode=job.episode, message=f"loaded {scene.name!r}")
+        query.reply(query.key_expr, reply.encode())
+
+    # ------------------------------------------------------------ camera thread
+
+    def _camera_loop(self) -> None:
+        assert self._render is not None
+        period = 1.0 / self.config.camera_hz
+        rendered_version = 0
+        seq = 0
+        next_frame = time.monotonic()
+        while not self._stop.is_set():
+            snap = _Snapshot()
+            self._requests.put(snap)
+            if not snap.done.wait(timeout=1.0):
+                continue
+            assert snap.poses is not None and snap.scene is not None
+            if snap.scene_version != rendered_version:
+                self._render.set_scene(snap.scene)
+                rendered_version = snap.scene_version
+            try:
+                frames = self._render.render(snap.poses)
+            except (EOFError, OSError) as exc:
+                if not self._stop.is_set():
+                    self._last_error = f"render process died: {exc}"
+                    log.error(self._last_error)
+                return
+            seq += 1
+            for cam, image in zip(CAMERAS, frames.images, strict=True):
+                frame = CameraFrame(seq=seq, capture_time=snap.time, camera=cam.name, encoding=Encoding.RGB8, pixels=image)
+                self._frame_pubs[cam.name].put(frame.encode())
+            self.stats.frames_published += 1
+            next_frame += period
+            delay = next_frame - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_frame = time.monotonic()
+

@@ -1,0 +1,81 @@
+"""Shared fixtures: a real civil-sim driver process and Zenoh client sessions on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import pytest
+
+from civil.runtime.protocol import JointState, Keys, ResetReply, ResetRequest
+from civil.runtime.transport import Latest, ZenohSettings, open_client_session
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return f"tcp/127.0.0.1:{port}"
+
+
+@dataclass
+class DriverProcess:
+    proc: subprocess.Popen
+    settings: ZenohSettings
+    keys: Keys
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 5.0) -> float:
+        """Signal the driver and return how long it took to exit (s)."""
+        t0 = time.monotonic()
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            self.proc.wait(timeout)
+        return time.monotonic() - t0
+
+
+def start_driver(*extra: str, robot: str = "testbot") -> DriverProcess:
+    endpoint = free_endpoint()
+    cmd = [sys.executable, "-m", "civil.sim_robot.cli", "--robot", robot, "--zenoh-endpoint", endpoint, *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    settings = ZenohSettings(endpoint=endpoint, connect_timeout_s=20.0)
+    driver = DriverProcess(proc, settings, Keys(robot))
+    # Wait until the driver publishes states.
+    session = open_client_session(settings)
+    try:
+        states = Latest(session, driver.keys.state, JointState.decode)
+        if states.wait(timeout=20.0) is None:
+            proc.kill()
+            raise RuntimeError(f"driver published no state: {proc.communicate()[1].decode()[-2000:]}")
+        states.close()
+    finally:
+        session.close()
+    return driver
+
+
+@pytest.fixture(scope="module")
+def driver() -> Iterator[DriverProcess]:
+    d = start_driver()
+    yield d
+    d.stop()
+    if d.proc.poll() is None:
+        d.proc.kill()
+
+
+@pytest.fixture
+def session(driver: DriverProcess):
+    s = open_client_session(driver.settings)
+    yield s
+    s.close()
+
+
+def reset(session, keys: Keys, scene: str = "", seq: int = 1) -> ResetReply:
+    replies = list(session.get(keys.reset, payload=ResetRequest(seq=seq, scene=scene).encode(), timeout=10.0))
+    assert len(replies) == 1, replies
+    assert replies[0].ok is not None, replies[0].err
+    return ResetReply.decode(replies[0].ok.payload.to_bytes())

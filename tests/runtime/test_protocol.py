@@ -1,0 +1,170 @@
+"""Wire protocol: round trips, and malformed bytes only ever raise ProtocolError."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from civil.runtime import protocol as P
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+vec7 = st.lists(finite, min_size=7, max_size=7).map(np.array)
+seq = st.integers(min_value=0, max_value=2**64 - 1)
+u32 = st.integers(min_value=0, max_value=2**32 - 1)
+text = st.text(max_size=200)
+
+
+@st.composite
+def frames(draw: st.DrawFn) -> P.CameraFrame:
+    enc = draw(st.sampled_from(list(P.Encoding)))
+    h, w = draw(st.integers(1, 12)), draw(st.integers(1, 12))
+    shape = (h, w) if enc is P.Encoding.MONO8 else (h, w, 3)
+    pixels = np.frombuffer(draw(st.binary(min_size=int(np.prod(shape)), max_size=int(np.prod(shape)))), np.uint8).reshape(shape)
+    name = draw(st.text(min_size=1, max_size=20).filter(lambda s: 0 < len(s.encode()) < 256))
+    return P.CameraFrame(seq=draw(seq), capture_time=draw(finite), camera=name, encoding=enc, pixels=pixels)
+
+
+states = st.builds(P.JointState, seq=seq, time=finite, q=vec7, dq=vec7, gripper_width=finite)
+commands = st.builds(
+    P.JointVelocityCommand,
+    seq=seq,
+    time=finite,
+    ttl=st.floats(min_value=1e-6, max_value=1e6),
+    dq=vec7,
+    gripper=finite,
+)
+statuses = st.builds(
+    P.DriverStatus,
+    seq=seq,
+    time=finite,
+    mode=st.sampled_from(list(P.DriverMode)),
+    watchdog_tripped=st.booleans(),
+    success=st.booleans(),
+    episode=u32,
+    last_error=text,
+)
+resets = st.builds(P.ResetRequest, seq=seq, scene=text)
+replies = st.builds(P.ResetReply, seq=seq, ok=st.booleans(), episode=u32, message=text)
+messages = st.one_of(states, commands, frames(), statuses, resets, replies)
+
+
+def same(a: P.Message, b: P.Message) -> bool:
+    if type(a) is not type(b):
+        return False
+    for name in a.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            if not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+@given(messages)
+def test_every_message_round_trips(msg: P.Message) -> None:
+    data = msg.encode()
+    assert same(type(msg).decode(data), msg)
+    assert same(P.decode(data), msg)
+
+
+def test_fixed_sizes_match_the_documented_layout() -> None:
+    s = P.JointState(seq=1, time=2.0, q=np.zeros(7), dq=np.ones(7), gripper_width=0.08)
+    c = P.JointVelocityCommand(seq=1, time=2.0, ttl=0.1, dq=np.zeros(7), gripper=0.0)
+    assert len(s.encode()) == 8 + 136
+    assert len(c.encode()) == 8 + 88
+    f = P.CameraFrame(seq=1, capture_time=0.0, camera="static", encoding=P.Encoding.RGB8, pixels=np.zeros((200, 200, 3), np.uint8))
+    assert len(f.encode()) == 8 + 22 + len("static") + 200 * 200 * 3
+    header = s.encode()[:8]
+    assert struct.unpack("<2sBBI", header) == (b"CV", P.VERSION, 1, 136)
+
+
+def _state_bytes() -> bytes:
+    return P.JointState(seq=7, time=1.5, q=np.arange(7.0), dq=np.zeros(7), gripper_width=0.04).encode()
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda b: b[:5], "truncated"),
+        (lambda b: b[:-1], "payload length"),
+        (lambda b: b + b"\0", "payload length"),
+        (lambda b: b[:2] + bytes([P.VERSION + 1]) + b[3:], "version"),
+        (lambda b: b"XX" + b[2:], "magic"),
+        (lambda b: b[:3] + bytes([99]) + b[4:], "unknown message type"),
+    ],
+)
+def test_malformed_state_raises_named_error(mutate, message: str) -> None:
+    with pytest.raises(P.ProtocolError, match=message):
+        P.JointState.decode(mutate(_state_bytes()))
+
+
+def test_wrong_kind_is_refused() -> None:
+    with pytest.raises(P.ProtocolError, match="expected a JOINT_VELOCITY_COMMAND"):
+        P.JointVelocityCommand.decode(_state_bytes())
+
+
+def test_non_finite_command_is_refused() -> None:
+    good = P.JointVelocityCommand(seq=1, time=0.0, ttl=0.1, dq=np.zeros(7), gripper=0.0).encode()
+    bad = good[:8 + 24] + struct.pack("<d", float("nan")) + good[8 + 32 :]
+    with pytest.raises(P.ProtocolError, match="NaN"):
+        P.JointVelocityCommand.decode(bad)
+    zero_ttl = good[:8 + 16] + struct.pack("<d", 0.0) + good[8 + 24 :]
+    with pytest.raises(P.ProtocolError, match="ttl"):
+        P.JointVelocityCommand.decode(zero_ttl)
+
+
+def test_frame_with_wrong_pixel_count_is_refused() -> None:
+    f = P.CameraFrame(seq=1, capture_time=0.0, camera="ego", encoding=P.Encoding.RGB8, pixels=np.zeros((4, 4, 3), np.uint8)).encode()
+    short = f[:-3]
+    short = short[:4] + struct.pack("<I", len(short) - 8) + short[8:]
+    with pytest.raises(P.ProtocolError, match="pixel bytes"):
+        P.CameraFrame.decode(short)
+
+
+@settings(max_examples=500)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash_a_decoder(data: bytes) -> None:
+    for decoder in (P.decode, P.JointState.decode, P.JointVelocityCommand.decode, P.CameraFrame.decode, P.DriverStatus.decode):
+        try:
+            decoder(data)
+        except P.ProtocolError:
+            pass
+
+
+@settings(max_examples=500)
+@given(messages, st.data())
+def test_mutated_messages_never_crash_a_decoder(msg: P.Message, data: st.DataObject) -> None:
+    raw = bytearray(msg.encode())
+    for _ in range(data.draw(st.integers(1, 4))):
+        op = data.draw(st.sampled_from(["flip", "cut", "insert"]))
+        if op == "flip" and raw:
+            i = data.draw(st.integers(0, len(raw) - 1))
+            raw[i] = data.draw(st.integers(0, 255))
+        elif op == "cut" and raw:
+            raw = raw[: data.draw(st.integers(0, len(raw) - 1))]
+        else:
+            i = data.draw(st.integers(0, len(raw)))
+            raw[i:i] = data.draw(st.binary(min_size=1, max_size=8))
+    try:
+        out = type(msg).decode(bytes(raw))
+    except P.ProtocolError:
+        return
+    assert type(out) is type(msg)
+
+
+def test_keys_live_under_the_robot_namespace() -> None:
+    k = P.Keys("panda1")
+    assert (k.state, k.command, k.status, k.reset) == (
+        "civil/panda1/state",
+        "civil/panda1/command",
+        "civil/panda1/status",
+        "civil/panda1/reset",
+    )
+    assert k.camera("static") == "civil/panda1/camera/static"
+    with pytest.raises(ValueError, match="robot"):
+        P.Keys("a/b")
