@@ -45,9 +45,13 @@ class JointLimits:
         for name in ("q_min", "q_max", "dq_max", "ddq_max", "dddq_max"):
             value = getattr(self, name)
             if value.shape != (N_JOINTS,):
-                raise ValueError(f"JointLimits.{name} must have shape ({N_JOINTS},), got {value.shape}")
+                raise ValueError(
+                    f"JointLimits.{name} must have shape ({N_JOINTS},), got {value.shape}"
+                )
         if not np.all(self.q_min < self.q_max):
-            raise ValueError(f"JointLimits.q_min must be below q_max, got {self.q_min} / {self.q_max}")
+            raise ValueError(
+                f"JointLimits.q_min must be below q_max, got {self.q_min} / {self.q_max}"
+            )
         for name in ("dq_max", "ddq_max", "dddq_max"):
             if not np.all(getattr(self, name) > 0):
                 raise ValueError(f"JointLimits.{name} must be positive, got {getattr(self, name)}")

@@ -75,9 +75,7 @@ class Keys:
 
     def __post_init__(self) -> None:
         if not _ROBOT_NAME.match(self.robot):
-            raise ValueError(
-                f"Keys.robot must match [A-Za-z0-9_-]{{1,64}}, got {self.robot!r}"
-            )
+            raise ValueError(f"Keys.robot must match [A-Za-z0-9_-]{{1,64}}, got {self.robot!r}")
 
     @property
     def prefix(self) -> str:
@@ -150,9 +148,7 @@ def _payload(data: bytes, kind: MessageType) -> memoryview:
 
 def _fixed(payload: memoryview, layout: struct.Struct, kind: MessageType) -> tuple:
     if len(payload) != layout.size:
-        raise ProtocolError(
-            f"{kind.name} payload must be {layout.size} bytes, got {len(payload)}"
-        )
+        raise ProtocolError(f"{kind.name} payload must be {layout.size} bytes, got {len(payload)}")
     return layout.unpack(payload)
 
 
@@ -185,7 +181,7 @@ class JointState:
     """Measured arm state, published by the driver at 100 Hz or more."""
 
     seq: int
-    time: float  # driver clock, s (Unix time)
+    time: float  # driver clock, s (see docs/protocol.md: steady, the same clock as frames)
     q: np.ndarray  # (7,) joint positions, rad
     dq: np.ndarray  # (7,) joint velocities, rad/s
     gripper_width: float  # distance between the fingers, m
@@ -254,7 +250,7 @@ class CameraFrame:
     """One image from a named camera, row-major, height x width x channels."""
 
     seq: int
-    capture_time: float  # clock of the capturing side when the image was taken, s
+    capture_time: float  # driver clock when the image was taken, s
     camera: str
     encoding: Encoding
     pixels: np.ndarray  # (H, W, C) uint8, or (H, W) for mono8
@@ -319,7 +315,7 @@ class DriverStatus:
     """The driver's state of mind, published when it changes and at least at 10 Hz."""
 
     seq: int
-    time: float  # driver clock, s (Unix time)
+    time: float  # driver clock, s
     mode: DriverMode
     watchdog_tripped: bool  # the last stop was the command watchdog's
     success: bool  # the loaded scene's task is solved (False where the scene has no task)

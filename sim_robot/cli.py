@@ -15,23 +15,38 @@ from civil.sim_robot.scene import Scene, SceneError
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="civil-sim", description=__doc__)
-    p.add_argument("--robot", default="franka", help="robot name in the key expressions (civil/<robot>/...)")
-    p.add_argument("--gui", action="store_true", help="open PyBullet's window instead of DIRECT mode")
+    p.add_argument(
+        "--robot", default="franka", help="robot name in the key expressions (civil/<robot>/...)"
+    )
+    p.add_argument(
+        "--gui", action="store_true", help="open PyBullet's window instead of DIRECT mode"
+    )
     p.add_argument("--scene", type=Path, help="scene JSON to load at start (default: a few blocks)")
     p.add_argument("--camera-hz", type=float, default=10.0, help="camera frame rate (Hz)")
     p.add_argument("--state-hz", type=float, default=120.0, help="joint state rate (Hz)")
-    p.add_argument("--no-cameras", action="store_true", help="do not render or publish camera frames")
-    p.add_argument("--zenoh-endpoint", default=DEFAULT_ENDPOINT, help="where to listen (default %(default)s)")
-    p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config file, used instead of the defaults")
+    p.add_argument(
+        "--no-cameras", action="store_true", help="do not render or publish camera frames"
+    )
+    p.add_argument(
+        "--zenoh-endpoint", default=DEFAULT_ENDPOINT, help="where to listen (default %(default)s)"
+    )
+    p.add_argument(
+        "--zenoh-config", type=Path, help="a Zenoh JSON5 config file, used instead of the defaults"
+    )
     p.add_argument("--duration", type=float, help="stop after this many seconds of wall time")
-    p.add_argument("--json", action="store_true", help="print run statistics as one JSON line at exit")
+    p.add_argument(
+        "--json", action="store_true", help="print run statistics as one JSON line at exit"
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     # Imported here so that --help answers without loading PyBullet.
     from civil.sim_robot.driver import DriverConfig, SimDriver  # noqa: PLC0415
 
@@ -60,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         driver.close()
     if args.json:
-        print(json.dumps({**stats.__dict__, "real_time_factor": stats.real_time_factor}), flush=True)
+        print(json.dumps(stats.summary()), flush=True)
     return 0
 
 

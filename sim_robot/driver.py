@@ -11,6 +11,7 @@ Threads and processes, and who owns what:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
@@ -54,6 +55,7 @@ from civil.sim_robot.world import (
 log = logging.getLogger(__name__)
 
 REST_VELOCITY = 1e-3  # rad/s: below this on every joint the arm counts as at rest
+_MAX_SAMPLES = 1_000_000  # latency samples kept for the statistics
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,8 @@ class DriverConfig:
                 raise ValueError(f"DriverConfig.{name} must be a positive number, got {value!r}")
         if self.state_hz > self.physics_hz:
             raise ValueError(
-                f"DriverConfig.state_hz ({self.state_hz}) cannot exceed physics_hz ({self.physics_hz})"
+                f"DriverConfig.state_hz ({self.state_hz}) cannot exceed "
+                f"physics_hz ({self.physics_hz})"
             )
 
 
@@ -91,10 +94,33 @@ class DriverStats:
     commands_received: int = 0
     commands_dropped: int = 0
     resets: int = 0
+    tick_lateness_s: list[float] = field(default_factory=list, repr=False)
+    command_latency_s: list[float] = field(default_factory=list, repr=False)
 
     @property
     def real_time_factor(self) -> float:
         return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+    def summary(self) -> dict[str, float | int]:
+        """Counters plus medians and tails (ms) of tick lateness and command latency.
+
+        Command latency is the driver's receipt time minus the command's send time, both
+        Unix time: meaningful only when sender and driver share a clock (one computer).
+        """
+        out: dict[str, float | int] = {
+            k: v for k, v in self.__dict__.items() if not isinstance(v, list)
+        }
+        out["real_time_factor"] = self.real_time_factor
+        for name, values in (
+            ("tick_late_ms", self.tick_lateness_s),
+            ("command_latency_ms", self.command_latency_s),
+        ):
+            if values:
+                a = np.asarray(values) * 1e3
+                out[f"{name}_p50"] = float(np.percentile(a, 50))
+                out[f"{name}_p99"] = float(np.percentile(a, 99))
+                out[f"{name}_max"] = float(a.max())
+        return out
 
 
 @dataclass
@@ -133,7 +159,9 @@ class SimDriver:
         self.world = World.create(self._client, scene or default_scene())
         pb.setTimeStep(self._dt, physicsClientId=self._client)
         for j in FINGER_JOINTS:
-            pb.changeDynamics(self.world.robot, j, lateralFriction=1.5, physicsClientId=self._client)
+            pb.changeDynamics(
+                self.world.robot, j, lateralFriction=1.5, physicsClientId=self._client
+            )
         self._tracker = VelocityTracker(self._dt, config.limits)
         self._mode = DriverMode.IDLE
         self._tripped = False
@@ -158,14 +186,21 @@ class SimDriver:
             )
             for cam in CAMERAS
         }
-        self._commands = Latest(self._session, self.keys.command, JointVelocityCommand.decode)
+        self._commands = Latest(
+            self._session,
+            self.keys.command,
+            JointVelocityCommand.decode,
+            on_message=self._on_command,
+        )
         self._reset_q = self._session.declare_queryable(self.keys.reset, self._on_reset)
         self._alive = self._session.liveliness().declare_token(self.keys.alive)
         self._render: RenderProcess | None = None
         self._camera_thread: threading.Thread | None = None
         if config.cameras:
             self._render = RenderProcess(self.world.scene)
-            self._camera_thread = threading.Thread(target=self._camera_loop, name="civil-cameras", daemon=True)
+            self._camera_thread = threading.Thread(
+                target=self._camera_loop, name="civil-cameras", daemon=True
+            )
 
     # ------------------------------------------------------------ public
 
@@ -196,6 +231,8 @@ class SimDriver:
                     next_status += 1.0 / self.config.status_hz
                 next_tick += self._dt
                 delay = next_tick - time.perf_counter()
+                if len(self.stats.tick_lateness_s) < _MAX_SAMPLES:
+                    self.stats.tick_lateness_s.append(max(0.0, -delay))
                 if delay > 0:
                     time.sleep(delay)
                 elif delay < -self._dt:
@@ -217,10 +254,8 @@ class SimDriver:
         self.stats.commands_received = counter.received
         self.stats.commands_dropped = counter.dropped
         for closer in (self._alive.undeclare, self._reset_q.undeclare, self._commands.close):
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 closer()
-            except zenoh.ZError:
-                pass
         self._session.close()
         pb.disconnect(self._client)
 
@@ -290,7 +325,7 @@ class SimDriver:
             if isinstance(req, _Reset):
                 self._do_reset(req)
             else:
-                req.time = time.time()
+                req.time = self.stats.sim_time_s
                 req.poses = self.world.poses()
                 req.scene = self.world.scene
                 req.scene_version = self._scene_version
@@ -323,7 +358,9 @@ class SimDriver:
     def _publish_state(self) -> None:
         q, dq, width = self.world.joint_state()
         self._state_seq += 1
-        msg = JointState(seq=self._state_seq, time=time.time(), q=q, dq=dq, gripper_width=width)
+        msg = JointState(
+            seq=self._state_seq, time=self.stats.sim_time_s, q=q, dq=dq, gripper_width=width
+        )
         self._state_pub.put(msg.encode())
         self.stats.states_published += 1
 
@@ -332,7 +369,7 @@ class SimDriver:
         self._status_seq += 1
         msg = DriverStatus(
             seq=self._status_seq,
-            time=time.time(),
+            time=self.stats.sim_time_s,
             mode=self._mode,
             watchdog_tripped=self._tripped,
             success=success,
@@ -343,6 +380,10 @@ class SimDriver:
 
     # ------------------------------------------------------------ Zenoh threads
 
+    def _on_command(self, cmd: JointVelocityCommand) -> None:
+        if len(self.stats.command_latency_s) < _MAX_SAMPLES:
+            self.stats.command_latency_s.append(time.time() - cmd.time)
+
     def _on_reset(self, query: zenoh.Query) -> None:
         seq = 0
         try:
@@ -351,14 +392,21 @@ class SimDriver:
             seq = request.seq
             scene = Scene.from_json(request.scene) if request.scene else default_scene()
         except (ProtocolError, SceneError) as exc:
-            query.reply(query.key_expr, ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode())
+            query.reply(
+                query.key_expr,
+                ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode(),
+            )
             return
         job = _Reset(scene)
         self._requests.put(job)
         if not job.done.wait(timeout=5.0):
-            reply = ResetReply(seq=seq, ok=False, episode=self._episode, message="driver did not reset in 5 s")
+            reply = ResetReply(
+                seq=seq, ok=False, episode=self._episode, message="driver did not reset in 5 s"
+            )
         else:
-            reply = ResetReply(seq=seq, ok=True, episode=job.episode, message=f"loaded {scene.name!r}")
+            reply = ResetReply(
+                seq=seq, ok=True, episode=job.episode, message=f"loaded {scene.name!r}"
+            )
         query.reply(query.key_expr, reply.encode())
 
     # ------------------------------------------------------------ camera thread
@@ -387,7 +435,13 @@ class SimDriver:
                 return
             seq += 1
             for cam, image in zip(CAMERAS, frames.images, strict=True):
-                frame = CameraFrame(seq=seq, capture_time=snap.time, camera=cam.name, encoding=Encoding.RGB8, pixels=image)
+                frame = CameraFrame(
+                    seq=seq,
+                    capture_time=snap.time,
+                    camera=cam.name,
+                    encoding=Encoding.RGB8,
+                    pixels=image,
+                )
                 self._frame_pubs[cam.name].put(frame.encode())
             self.stats.frames_published += 1
             next_frame += period
@@ -396,4 +450,3 @@ class SimDriver:
                 self._stop.wait(delay)
             else:
                 next_frame = time.monotonic()
-

@@ -8,6 +8,7 @@ from snapshots sent over a pipe; it sends the pixels back.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 from dataclasses import dataclass
@@ -62,7 +63,9 @@ class RenderProcess:
     def __init__(self, scene: Scene) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, scene.to_json()), daemon=True, name="civil-render")
+        self._proc = ctx.Process(
+            target=_serve, args=(child, scene.to_json()), daemon=True, name="civil-render"
+        )
         self._proc.start()
         child.close()
 
@@ -83,10 +86,8 @@ class RenderProcess:
         return self._proc.is_alive()
 
     def close(self, timeout: float = 0.5) -> None:
-        try:
+        with contextlib.suppress(OSError):
             self._conn.send(("quit", None))
-        except (BrokenPipeError, OSError):
-            pass
         self._proc.join(timeout)
         if self._proc.is_alive():
             self._proc.terminate()

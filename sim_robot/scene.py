@@ -49,7 +49,9 @@ class ObjectSpec:
         if not self.name or not isinstance(self.name, str):
             raise SceneError(f"object name must be a non-empty string, got {self.name!r}")
         if self.shape not in SHAPES:
-            raise SceneError(f"object {self.name!r}: shape must be one of {SHAPES}, got {self.shape!r}")
+            raise SceneError(
+                f"object {self.name!r}: shape must be one of {SHAPES}, got {self.shape!r}"
+            )
         object.__setattr__(self, "size", _floats(self.size, 3, f"object {self.name!r} size"))
         object.__setattr__(
             self, "position", _floats(self.position, 3, f"object {self.name!r} position")
@@ -79,7 +81,11 @@ class Scene:
             raise SceneError(f"scene {self.name!r}: duplicate object names {dupes}")
 
     def to_json(self) -> str:
-        doc = {"format": SCENE_FORMAT, "name": self.name, "objects": [asdict(o) for o in self.objects]}
+        doc = {
+            "format": SCENE_FORMAT,
+            "name": self.name,
+            "objects": [asdict(o) for o in self.objects],
+        }
         return json.dumps(doc)
 
     @classmethod
@@ -87,7 +93,9 @@ class Scene:
         if not isinstance(doc, dict):
             raise SceneError(f"a scene must be a JSON object, got {type(doc).__name__}")
         if doc.get("format", SCENE_FORMAT) != SCENE_FORMAT:
-            raise SceneError(f"scene format {doc.get('format')!r}, this version reads {SCENE_FORMAT}")
+            raise SceneError(
+                f"scene format {doc.get('format')!r}, this version reads {SCENE_FORMAT}"
+            )
         objects = doc.get("objects", [])
         if not isinstance(objects, list):
             raise SceneError("scene 'objects' must be a list")
@@ -118,9 +126,32 @@ def default_scene() -> Scene:
     return Scene(
         name="default",
         objects=(
-            ObjectSpec("red block", position=(0.55, 0.10, 0.025), rgba=(0.85, 0.1, 0.1, 1), category="block"),
-            ObjectSpec("blue block", position=(0.50, -0.15, 0.025), rgba=(0.1, 0.2, 0.85, 1), category="block"),
-            ObjectSpec("green block", position=(0.65, -0.05, 0.025), yaw=0.6, rgba=(0.1, 0.7, 0.2, 1), category="block"),
-            ObjectSpec("yellow ball", shape="sphere", size=(0.05, 0.05, 0.05), position=(0.45, 0.25, 0.025), rgba=(0.9, 0.85, 0.1, 1), category="ball"),
+            ObjectSpec(
+                "red block",
+                position=(0.55, 0.10, 0.025),
+                rgba=(0.85, 0.1, 0.1, 1),
+                category="block",
+            ),
+            ObjectSpec(
+                "blue block",
+                position=(0.50, -0.15, 0.025),
+                rgba=(0.1, 0.2, 0.85, 1),
+                category="block",
+            ),
+            ObjectSpec(
+                "green block",
+                position=(0.65, -0.05, 0.025),
+                yaw=0.6,
+                rgba=(0.1, 0.7, 0.2, 1),
+                category="block",
+            ),
+            ObjectSpec(
+                "yellow ball",
+                shape="sphere",
+                size=(0.05, 0.05, 0.05),
+                position=(0.45, 0.25, 0.025),
+                rgba=(0.9, 0.85, 0.1, 1),
+                category="ball",
+            ),
         ),
     )

@@ -45,9 +45,7 @@ class CameraSpec:
         """3x3 camera matrix K in pixels (OpenCV convention)."""
         fy = 0.5 * self.height / math.tan(math.radians(self.fov_deg) / 2)
         fx = fy  # square pixels
-        return np.array(
-            [[fx, 0.0, self.width / 2], [0.0, fy, self.height / 2], [0.0, 0.0, 1.0]]
-        )
+        return np.array([[fx, 0.0, self.width / 2], [0.0, fy, self.height / 2], [0.0, 0.0, 1.0]])
 
     def projection(self) -> list[float]:
         return pb.computeProjectionMatrixFOV(
@@ -137,7 +135,9 @@ class World:
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Arm positions (rad), velocities (rad/s), gripper width (m)."""
-        states = pb.getJointStates(self.robot, ARM_JOINTS + FINGER_JOINTS, physicsClientId=self.client)
+        states = pb.getJointStates(
+            self.robot, ARM_JOINTS + FINGER_JOINTS, physicsClientId=self.client
+        )
         q = np.array([s[0] for s in states[:N_JOINTS]])
         dq = np.array([s[1] for s in states[:N_JOINTS]])
         width = float(states[N_JOINTS][0] + states[N_JOINTS + 1][0])
@@ -146,7 +146,9 @@ class World:
     def poses(self) -> np.ndarray:
         """Flat snapshot: 9 robot joint positions, then 7 numbers (xyz, quaternion xyzw)
         per scene object in scene order. The render client applies it with ``apply``."""
-        states = pb.getJointStates(self.robot, ARM_JOINTS + FINGER_JOINTS, physicsClientId=self.client)
+        states = pb.getJointStates(
+            self.robot, ARM_JOINTS + FINGER_JOINTS, physicsClientId=self.client
+        )
         out = [s[0] for s in states]
         for body in self.objects.values():
             pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
@@ -160,11 +162,15 @@ class World:
             pb.resetJointState(self.robot, j, float(qj), physicsClientId=self.client)
         rest = snapshot[len(joints) :].reshape(-1, 7)
         for body, pose in zip(self.objects.values(), rest, strict=True):
-            pb.resetBasePositionAndOrientation(body, pose[:3], pose[3:], physicsClientId=self.client)
+            pb.resetBasePositionAndOrientation(
+                body, pose[:3], pose[3:], physicsClientId=self.client
+            )
 
     def link_pose(self, link: int) -> tuple[np.ndarray, np.ndarray]:
         """World position (m) and 3x3 rotation of a robot link frame."""
-        st = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self.client)
+        st = pb.getLinkState(
+            self.robot, link, computeForwardKinematics=True, physicsClientId=self.client
+        )
         rot = np.asarray(pb.getMatrixFromQuaternion(st[5]), dtype=float).reshape(3, 3)
         return np.asarray(st[4], dtype=float), rot
 
@@ -199,9 +205,13 @@ class World:
         return np.ascontiguousarray(rgba[:, :, :3]), body
 
 
-def _box(client: int, half: tuple, position: tuple, rgba: tuple, mass: float, yaw: float = 0.0) -> int:
+def _box(
+    client: int, half: tuple, position: tuple, rgba: tuple, mass: float, yaw: float = 0.0
+) -> int:
     col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
-    vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=client)
+    vis = pb.createVisualShape(
+        pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=client
+    )
     return pb.createMultiBody(
         mass,
         col,
@@ -214,19 +224,34 @@ def _box(client: int, half: tuple, position: tuple, rgba: tuple, mass: float, ya
 
 def _make_object(client: int, spec: ObjectSpec) -> int:
     if spec.shape == "box":
-        body = _box(client, tuple(s / 2 for s in spec.size), spec.position, spec.rgba, spec.mass, spec.yaw)
+        body = _box(
+            client, tuple(s / 2 for s in spec.size), spec.position, spec.rgba, spec.mass, spec.yaw
+        )
     else:
         radius = spec.size[0] / 2
         if spec.shape == "sphere":
             col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=radius, physicsClientId=client)
-            vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=radius, rgbaColor=spec.rgba, physicsClientId=client)
-        else:
-            col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=radius, height=spec.size[2], physicsClientId=client)
             vis = pb.createVisualShape(
-                pb.GEOM_CYLINDER, radius=radius, length=spec.size[2], rgbaColor=spec.rgba, physicsClientId=client
+                pb.GEOM_SPHERE, radius=radius, rgbaColor=spec.rgba, physicsClientId=client
+            )
+        else:
+            col = pb.createCollisionShape(
+                pb.GEOM_CYLINDER, radius=radius, height=spec.size[2], physicsClientId=client
+            )
+            vis = pb.createVisualShape(
+                pb.GEOM_CYLINDER,
+                radius=radius,
+                length=spec.size[2],
+                rgbaColor=spec.rgba,
+                physicsClientId=client,
             )
         body = pb.createMultiBody(
-            spec.mass, col, vis, spec.position, pb.getQuaternionFromEuler((0, 0, spec.yaw)), physicsClientId=client
+            spec.mass,
+            col,
+            vis,
+            spec.position,
+            pb.getQuaternionFromEuler((0, 0, spec.yaw)),
+            physicsClientId=client,
         )
     pb.changeDynamics(body, -1, lateralFriction=1.0, spinningFriction=0.001, physicsClientId=client)
     return body

@@ -41,8 +41,22 @@ class DriverProcess:
 
 def start_driver(*extra: str, robot: str = "testbot") -> DriverProcess:
     endpoint = free_endpoint()
-    cmd = [sys.executable, "-m", "civil.sim_robot.cli", "--robot", robot, "--zenoh-endpoint", endpoint, *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "civil.sim_robot.cli",
+        "--robot",
+        robot,
+        "--zenoh-endpoint",
+        endpoint,
+        *extra,
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     settings = ZenohSettings(endpoint=endpoint, connect_timeout_s=20.0)
     driver = DriverProcess(proc, settings, Keys(robot))
     # Wait until the driver publishes states.
@@ -51,7 +65,9 @@ def start_driver(*extra: str, robot: str = "testbot") -> DriverProcess:
         states = Latest(session, driver.keys.state, JointState.decode)
         if states.wait(timeout=20.0) is None:
             proc.kill()
-            raise RuntimeError(f"driver published no state: {proc.communicate()[1].decode()[-2000:]}")
+            raise RuntimeError(
+                f"driver published no state: {proc.communicate()[1].decode()[-2000:]}"
+            )
         states.close()
     finally:
         session.close()
@@ -75,7 +91,9 @@ def session(driver: DriverProcess):
 
 
 def reset(session, keys: Keys, scene: str = "", seq: int = 1) -> ResetReply:
-    replies = list(session.get(keys.reset, payload=ResetRequest(seq=seq, scene=scene).encode(), timeout=10.0))
+    replies = list(
+        session.get(keys.reset, payload=ResetRequest(seq=seq, scene=scene).encode(), timeout=10.0)
+    )
     assert len(replies) == 1, replies
     assert replies[0].ok is not None, replies[0].err
     return ResetReply.decode(replies[0].ok.payload.to_bytes())

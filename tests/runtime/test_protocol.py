@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import struct
 
 import numpy as np
@@ -23,9 +24,13 @@ def frames(draw: st.DrawFn) -> P.CameraFrame:
     enc = draw(st.sampled_from(list(P.Encoding)))
     h, w = draw(st.integers(1, 12)), draw(st.integers(1, 12))
     shape = (h, w) if enc is P.Encoding.MONO8 else (h, w, 3)
-    pixels = np.frombuffer(draw(st.binary(min_size=int(np.prod(shape)), max_size=int(np.prod(shape)))), np.uint8).reshape(shape)
+    pixels = np.frombuffer(
+        draw(st.binary(min_size=int(np.prod(shape)), max_size=int(np.prod(shape)))), np.uint8
+    ).reshape(shape)
     name = draw(st.text(min_size=1, max_size=20).filter(lambda s: 0 < len(s.encode()) < 256))
-    return P.CameraFrame(seq=draw(seq), capture_time=draw(finite), camera=name, encoding=enc, pixels=pixels)
+    return P.CameraFrame(
+        seq=draw(seq), capture_time=draw(finite), camera=name, encoding=enc, pixels=pixels
+    )
 
 
 states = st.builds(P.JointState, seq=seq, time=finite, q=vec7, dq=vec7, gripper_width=finite)
@@ -77,14 +82,34 @@ def test_fixed_sizes_match_the_documented_layout() -> None:
     c = P.JointVelocityCommand(seq=1, time=2.0, ttl=0.1, dq=np.zeros(7), gripper=0.0)
     assert len(s.encode()) == 8 + 136
     assert len(c.encode()) == 8 + 88
-    f = P.CameraFrame(seq=1, capture_time=0.0, camera="static", encoding=P.Encoding.RGB8, pixels=np.zeros((200, 200, 3), np.uint8))
+    f = P.CameraFrame(
+        seq=1,
+        capture_time=0.0,
+        camera="static",
+        encoding=P.Encoding.RGB8,
+        pixels=np.zeros((200, 200, 3), np.uint8),
+    )
     assert len(f.encode()) == 8 + 22 + len("static") + 200 * 200 * 3
+    st_ = P.DriverStatus(
+        seq=1,
+        time=0.0,
+        mode=P.DriverMode.IDLE,
+        watchdog_tripped=False,
+        success=False,
+        episode=0,
+        last_error="ab",
+    )
+    assert len(st_.encode()) == 8 + 26 + 2
+    assert len(P.ResetReply(seq=1, ok=True, episode=3, message="").encode()) == 8 + 16
+    assert len(P.ResetRequest(seq=1, scene="{}").encode()) == 8 + 8 + 2
     header = s.encode()[:8]
     assert struct.unpack("<2sBBI", header) == (b"CV", P.VERSION, 1, 136)
 
 
 def _state_bytes() -> bytes:
-    return P.JointState(seq=7, time=1.5, q=np.arange(7.0), dq=np.zeros(7), gripper_width=0.04).encode()
+    return P.JointState(
+        seq=7, time=1.5, q=np.arange(7.0), dq=np.zeros(7), gripper_width=0.04
+    ).encode()
 
 
 @pytest.mark.parametrize(
@@ -110,16 +135,22 @@ def test_wrong_kind_is_refused() -> None:
 
 def test_non_finite_command_is_refused() -> None:
     good = P.JointVelocityCommand(seq=1, time=0.0, ttl=0.1, dq=np.zeros(7), gripper=0.0).encode()
-    bad = good[:8 + 24] + struct.pack("<d", float("nan")) + good[8 + 32 :]
+    bad = good[: 8 + 24] + struct.pack("<d", float("nan")) + good[8 + 32 :]
     with pytest.raises(P.ProtocolError, match="NaN"):
         P.JointVelocityCommand.decode(bad)
-    zero_ttl = good[:8 + 16] + struct.pack("<d", 0.0) + good[8 + 24 :]
+    zero_ttl = good[: 8 + 16] + struct.pack("<d", 0.0) + good[8 + 24 :]
     with pytest.raises(P.ProtocolError, match="ttl"):
         P.JointVelocityCommand.decode(zero_ttl)
 
 
 def test_frame_with_wrong_pixel_count_is_refused() -> None:
-    f = P.CameraFrame(seq=1, capture_time=0.0, camera="ego", encoding=P.Encoding.RGB8, pixels=np.zeros((4, 4, 3), np.uint8)).encode()
+    f = P.CameraFrame(
+        seq=1,
+        capture_time=0.0,
+        camera="ego",
+        encoding=P.Encoding.RGB8,
+        pixels=np.zeros((4, 4, 3), np.uint8),
+    ).encode()
     short = f[:-3]
     short = short[:4] + struct.pack("<I", len(short) - 8) + short[8:]
     with pytest.raises(P.ProtocolError, match="pixel bytes"):
@@ -129,11 +160,15 @@ def test_frame_with_wrong_pixel_count_is_refused() -> None:
 @settings(max_examples=500)
 @given(st.binary(max_size=300))
 def test_random_bytes_never_crash_a_decoder(data: bytes) -> None:
-    for decoder in (P.decode, P.JointState.decode, P.JointVelocityCommand.decode, P.CameraFrame.decode, P.DriverStatus.decode):
-        try:
+    for decoder in (
+        P.decode,
+        P.JointState.decode,
+        P.JointVelocityCommand.decode,
+        P.CameraFrame.decode,
+        P.DriverStatus.decode,
+    ):
+        with contextlib.suppress(P.ProtocolError):
             decoder(data)
-        except P.ProtocolError:
-            pass
 
 
 @settings(max_examples=500)

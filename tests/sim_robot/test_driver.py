@@ -1,0 +1,205 @@
+"""The PyBullet Franka driver over real Zenoh on loopback, in a real civil-sim process."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from civil.runtime.limits import FRANKA
+from civil.runtime.protocol import (
+    CameraFrame,
+    DriverMode,
+    DriverStatus,
+    JointState,
+    JointVelocityCommand,
+)
+from civil.runtime.transport import Latest
+from civil.sim_robot.scene import ObjectSpec, Scene
+from tests.conftest import DriverProcess, reset, start_driver
+
+
+class Recorder:
+    """Every message received on a key, with local receipt times."""
+
+    def __init__(self, session, key: str, decode) -> None:
+        self.items: list = []
+        self.times: list[float] = []
+        self._lock = threading.Lock()
+        self.sub = Latest(session, key, decode, on_message=self._add)
+
+    def _add(self, msg) -> None:
+        with self._lock:
+            self.items.append(msg)
+            self.times.append(time.monotonic())
+
+    def since(self, t0: float) -> list:
+        with self._lock:
+            return [m for m, t in zip(self.items, self.times, strict=True) if t >= t0]
+
+
+def stream(
+    session,
+    key: str,
+    dq: np.ndarray,
+    seconds: float,
+    ttl: float = 0.1,
+    gripper: float = 0.0,
+    seq0: int = 0,
+) -> int:
+    """Publish dq at 100 Hz for ``seconds``; return the last seq used."""
+    pub = session.declare_publisher(key)
+    seq = seq0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        seq += 1
+        pub.put(
+            JointVelocityCommand(
+                seq=seq, time=time.time(), ttl=ttl, dq=dq, gripper=gripper
+            ).encode()
+        )
+        time.sleep(0.01)
+    pub.undeclare()
+    return seq
+
+
+def test_states_and_frames_at_the_configured_rates(driver: DriverProcess, session) -> None:
+    states = Recorder(session, driver.keys.state, JointState.decode)
+    static = Recorder(session, driver.keys.camera("static"), CameraFrame.decode)
+    ego = Recorder(session, driver.keys.camera("ego"), CameraFrame.decode)
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    time.sleep(3.0)
+    t1 = time.monotonic()
+    n_state = len([t for t in states.times if t0 <= t < t1])
+    n_static = len([t for t in static.times if t0 <= t < t1])
+    n_ego = len([t for t in ego.times if t0 <= t < t1])
+    assert 120 * 3 * 0.8 <= n_state <= 120 * 3 * 1.2
+    assert 10 * 3 * 0.8 <= n_static <= 10 * 3 * 1.2
+    assert 10 * 3 * 0.8 <= n_ego <= 10 * 3 * 1.2
+    f = static.items[-1]
+    assert (f.height, f.width, f.pixels.shape) == (200, 200, (200, 200, 3))
+    assert ego.items[-1].pixels.shape == (84, 84, 3)
+    assert f.pixels.std() > 5  # an actual picture, not a blank buffer
+    seqs = [s.seq for s in states.items]
+    assert seqs == sorted(seqs)
+
+
+def test_positive_velocity_moves_a_joint_positive(driver: DriverProcess, session) -> None:
+    reset(session, driver.keys)
+    states = Latest(session, driver.keys.state, JointState.decode)
+    time.sleep(0.2)
+    q0 = states.get()[0].q.copy()
+    dq = np.zeros(7)
+    dq[0] = 0.5
+    stream(session, driver.keys.command, dq, 1.0)
+    q1 = states.get()[0].q
+    assert q1[0] - q0[0] > 0.3  # ~0.5 rad/s for 1 s, less the ramps
+    assert np.all(np.abs(q1[1:] - q0[1:]) < 0.05)
+
+
+def test_watchdog_stops_the_arm_within_acceleration_limits(driver: DriverProcess, session) -> None:
+    reset(session, driver.keys)
+    states = Recorder(session, driver.keys.state, JointState.decode)
+    status = Recorder(session, driver.keys.status, DriverStatus.decode)
+    dq = np.array([1.0, 0.0, 0.0, 0.0, 1.5, 0.0, 0.0])
+    ttl = 0.1
+    stream(session, driver.keys.command, dq, 1.0, ttl=ttl)
+    t_stop = time.monotonic()
+    time.sleep(1.0)
+    after = states.since(t_stop)
+    # At rest (and reported so) well inside ttl + the time to brake from 1.5 rad/s.
+    brake_s = ttl + float(np.max(np.abs(dq) / FRANKA.ddq_max)) + 0.1
+    rest = [s for s in after if np.all(np.abs(s.dq) < 1e-2)]
+    assert rest, "arm never came to rest"
+    t_rest = states.times[states.items.index(rest[0])] - t_stop
+    assert t_rest < brake_s + 0.1
+    modes = [s.mode for s in status.since(t_stop)]
+    assert DriverMode.STOPPING in modes and DriverMode.STOPPED in modes
+    assert status.since(t_stop)[-1].watchdog_tripped
+    # Accelerations measured from the published velocities stay inside the Franka limits.
+    window = [s for s in states.items if s.time >= after[0].time - 0.2]
+    t = np.array([s.time for s in window])
+    v = np.array([s.dq for s in window])
+    acc = np.diff(v, axis=0) / np.diff(t)[:, None]
+    assert np.all(np.abs(acc) <= FRANKA.ddq_max * 1.25), np.abs(acc).max(axis=0)
+
+
+def test_joint_limits_are_never_crossed(driver: DriverProcess, session) -> None:
+    reset(session, driver.keys)
+    states = Recorder(session, driver.keys.state, JointState.decode)
+    # Joint 4's upper limit is -0.0698 rad (home -2.356) and joint 1's lower limit is
+    # -2.8973 rad (home 0): drive both hard past their limits.
+    dq = np.array([-2.175, 0.0, 0.0, 2.175, 0.0, 0.0, 0.0])
+    stream(session, driver.keys.command, dq, 2.5)
+    q = np.array([s.q for s in states.items])
+    assert q[:, 3].max() <= FRANKA.q_max[3] + 1e-3
+    assert q[:, 0].min() >= FRANKA.q_min[0] - 1e-3
+    assert q[-1, 3] > FRANKA.q_max[3] - 0.1  # it did get there
+    assert q[-1, 0] < FRANKA.q_min[0] + 0.1
+    dqs = np.array([s.dq for s in states.items])
+    assert np.all(np.abs(dqs) <= FRANKA.dq_max * 1.05)
+
+
+def test_velocity_commands_are_clamped_to_franka_limits(driver: DriverProcess, session) -> None:
+    reset(session, driver.keys)
+    states = Recorder(session, driver.keys.state, JointState.decode)
+    stream(session, driver.keys.command, np.array([9.0, 0, 0, 0, 0, 0, 0]), 0.6)
+    v = np.array([s.dq[0] for s in states.items])
+    assert v.max() <= FRANKA.dq_max[0] * 1.05
+    assert v.max() > FRANKA.dq_max[0] * 0.8
+
+
+def test_reset_loads_the_given_scene_and_homes_the_arm(driver: DriverProcess, session) -> None:
+    stream(session, driver.keys.command, np.array([0.5, 0, 0, 0, 0, 0, 0]), 0.5)
+    scene = Scene(
+        name="two",
+        objects=(ObjectSpec("only block", position=(0.4, 0.2, 0.025), rgba=(1, 0, 0, 1)),),
+    )
+    reply = reset(session, driver.keys, scene.to_json(), seq=42)
+    assert reply.ok and reply.seq == 42 and reply.episode >= 1
+    time.sleep(0.3)
+    state = Latest(session, driver.keys.state, JointState.decode).wait(2.0)
+    assert np.allclose(state.q, [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], atol=0.02)
+    assert state.gripper_width == pytest.approx(0.08, abs=0.005)
+    bad = reset(session, driver.keys, '{"objects": [{"name": "x", "shape": "cone"}]}', seq=43)
+    assert not bad.ok and "shape" in bad.message
+
+
+def test_gripper_closes_and_opens(driver: DriverProcess, session) -> None:
+    reset(session, driver.keys)
+    states = Latest(session, driver.keys.state, JointState.decode)
+    stream(session, driver.keys.command, np.zeros(7), 1.0, gripper=1.0)
+    assert states.get()[0].gripper_width < 0.01
+    stream(session, driver.keys.command, np.zeros(7), 1.0, gripper=0.0)
+    assert states.get()[0].gripper_width > 0.07
+
+
+def test_malformed_commands_are_dropped_and_the_driver_keeps_going(
+    driver: DriverProcess, session
+) -> None:
+    reset(session, driver.keys)
+    states = Latest(session, driver.keys.state, JointState.decode)
+    pub = session.declare_publisher(driver.keys.command)
+    good = JointVelocityCommand(
+        seq=1, time=time.time(), ttl=0.1, dq=np.zeros(7), gripper=0.0
+    ).encode()
+    for junk in (b"", b"garbage", good[:-4], good[:2] + b"\x09" + good[3:]):
+        pub.put(junk)
+    time.sleep(0.2)
+    q0 = states.get()[0].q.copy()
+    stream(session, driver.keys.command, np.array([0, 0, 0, 0, 0, 0, 0.8]), 0.8)
+    assert states.get()[0].q[6] - q0[6] > 0.3
+    assert driver.proc.poll() is None
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_driver_exits_within_a_second_on_signals(sig: str) -> None:
+    import signal
+
+    d = start_driver(robot=f"sig{sig.lower()}")
+    took = d.stop(getattr(signal, sig))
+    assert d.proc.returncode == 0, d.proc.stderr.read().decode()[-1000:]
+    assert took < 1.0
