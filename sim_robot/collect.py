@@ -1,13 +1,343 @@
-"""``civil-collect``: collect demonstrations (not available in this version yet)."""
+"""``civil-collect``: record demonstrations (and play data) with markers and language.
+
+    civil-collect --task pick --episodes 40 --out data/pick.hdf5 [--play 40] [--seed S]
+                  [--split train] [--scenarios FILE] [--append]
+
+Runs the scripted expert in the simulator in-process (as fast as it computes), keeps the
+successful episodes, and writes every step's images, state x, action u, marker readings b,
+the boxes of the task-relevant objects and the masks built from them (see dataset.py).
+The task-relevant objects are the ones the prompts name (grounded with a sentence-embedding
+model) plus the objects the markers sit on.
+
+Play episodes put the task's objects in new places (drawn from the test distribution, with
+seeds no evaluation uses) and record observations, markers and masks, but no actions.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
 import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from civil.sim_robot.annotate import (
+    boxes,
+    marker_readings,
+    mask_from_boxes,
+    nearest_objects,
+    visible,
+)
+from civil.sim_robot.dataset import (
+    CameraInfo,
+    Dataset,
+    DatasetError,
+    DatasetMeta,
+    DatasetWriter,
+    Episode,
+)
+from civil.sim_robot.env import SimEnv
+from civil.sim_robot.expert import ScriptedExpert
+from civil.sim_robot.tasks import (
+    SPLITS,
+    TASKS,
+    Scenario,
+    ScenarioError,
+    load_scenarios,
+    sample_scenario,
+)
+from civil.sim_robot.world import EGO_CAMERA, STATIC_CAMERA, static_camera_pose
+
+log = logging.getLogger(__name__)
+
+PLAY_SEED_OFFSET = 1_000_000  # play scenarios never share seeds with evaluation scenarios
+MAX_STEPS = 150  # control steps per episode (15 s at 10 Hz)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    out: Path
+    episodes: int = 40
+    play: int = 0
+    seed: int = 0
+    split: str = "train"
+    scenarios: Path | None = None
+    append: bool = False
+    control_hz: float = 10.0
+    max_steps: int = MAX_STEPS
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"CollectConfig.task must be one of {TASKS}, got {self.task!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"CollectConfig.split must be one of {SPLITS}, got {self.split!r}")
+        if self.episodes < 0 or self.play < 0:
+            raise ValueError(f"CollectConfig.episodes and play must be >= 0, got {self.episodes}, {self.play}")
+        if self.max_steps <= 0:
+            raise ValueError(f"CollectConfig.max_steps must be positive, got {self.max_steps}")
+
+
+@dataclass
+class CollectReport:
+    demos: int = 0
+    play: int = 0
+    attempts: int = 0
+    failures: int = 0
+    steps: int = 0
+    seconds: float = 0.0
+    wanted: int = 0
+
+
+class Annotator:
+    """Turns a scenario's prompts and markers into the relevant-object set, then annotates
+    each frame with marker readings, boxes and masks."""
+
+    def __init__(self, ground: Callable[[list[str], Scenario], tuple[str, ...]]) -> None:
+        self._ground = ground
+        self._static_pose = static_camera_pose()
+
+    def relevant(self, env: SimEnv, scenario: Scenario) -> tuple[str, ...]:
+        named = set(self._ground(list(scenario.prompts), scenario))
+        objects = {n: env.world.object_pose(n)[0] for n in env.world.objects}
+        marker_positions = [objects[n] for n in scenario.marked]
+        named.update(nearest_objects(marker_positions, objects))
+        return tuple(sorted(named))
+
+    def frame(self, env: SimEnv, obs, scenario: Scenario, relevant: tuple[str, ...], box_order: tuple[str, ...]) -> dict[str, np.ndarray]:
+        world = env.world
+        marked_ids = [world.objects[n] for n in scenario.marked]
+        b = marker_readings(
+            [world.object_pose(n) for n in scenario.marked],
+            visible(obs.static_seg, marked_ids),
+            self._static_pose,
+        )
+        rel_ids = [world.objects[n] for n in relevant if n in world.objects]
+        order_ids = [world.objects.get(n, -2) for n in box_order]
+        static_boxes = boxes(obs.static_seg, order_ids)
+        ego_boxes = boxes(obs.ego_seg, order_ids)
+        return {
+            "markers": b,
+            "static_boxes": static_boxes,
+            "ego_boxes": ego_boxes,
+            "static_mask": mask_from_boxes(obs.static_seg.shape, boxes(obs.static_seg, rel_ids)),
+            "ego_mask": mask_from_boxes(obs.ego_seg.shape, boxes(obs.ego_seg, rel_ids)),
+        }
+
+
+def run_episode(
+    env: SimEnv, scenario: Scenario, annotator: Annotator, box_order: tuple[str, ...], max_steps: int, record_actions: bool
+) -> tuple[Episode, bool]:
+    """Run the expert on one scenario; return the recorded episode and whether it succeeded."""
+    obs = env.reset(scenario)
+    relevant = annotator.relevant(env, scenario)
+    expert = ScriptedExpert(env.world, scenario, env.control_hz)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in Episode.OBS_KEYS}
+    actions: list[np.ndarray] = []
+    success = False
+    for _ in range(max_steps):
+        u = expert.act()
+        rows["state"].append(obs.state)
+        rows["static_image"].append(obs.static)
+        rows["ego_image"].append(obs.ego)
+        rows["ego_pose"].append(obs.ego_pose.astype(np.float32))
+        for k, v in annotator.frame(env, obs, scenario, relevant, box_order).items():
+            rows[k].append(v)
+        actions.append(u.astype(np.float32))
+        env.step(u)
+        if env.success():
+            success = True
+            break
+        if env.failed:
+            break
+        obs = env.observe()
+    episode = Episode(
+        **{k: np.stack(v) for k, v in rows.items()},
+        actions=np.stack(actions) if record_actions else None,
+        attrs={
+            "scenario": scenario.to_json(),
+            "prompts": list(scenario.prompts),
+            "relevant": list(relevant),
+            "seen": scenario.seen,
+            "success": success,
+        },
+    )
+    return episode, success
+
+
+def dataset_meta(task: str, control_hz: float, marked: tuple[str, ...], relevant: tuple[str, ...]) -> DatasetMeta:
+    return DatasetMeta(
+        task=task,
+        frame_rate_hz=control_hz,
+        cameras={
+            "static": CameraInfo(STATIC_CAMERA.width, STATIC_CAMERA.height, STATIC_CAMERA.intrinsics().tolist(), static_camera_pose().tolist()),
+            "ego": CameraInfo(EGO_CAMERA.width, EGO_CAMERA.height, EGO_CAMERA.intrinsics().tolist(), None),
+        },
+        marked=marked,
+        relevant=relevant,
+    )
+
+
+def _scenario_stream(config: CollectConfig, start: int) -> Iterator[tuple[int, Scenario]]:
+    """(source index, scenario) pairs from ``start``: indices into the scenario file, or
+    seeds of the chosen split."""
+    if config.scenarios is not None:
+        scenarios = load_scenarios(config.scenarios)
+        wrong = [s.task for s in scenarios if s.task != config.task]
+        if wrong:
+            raise ScenarioError(f"{config.scenarios}: holds {wrong[0]!r} scenarios, --task is {config.task!r}")
+        yield from list(enumerate(scenarios))[start:]
+        return
+    index = start
+    while True:
+        yield index, sample_scenario(config.task, config.split, index)
+        index += 1
+
+
+def _resume_points(path: Path) -> tuple[int, int]:
+    """The next demo and play source indices after what an existing dataset holds."""
+    with Dataset(path) as ds:
+        out = []
+        for play in (False, True):
+            used = [int(ds.group(n, play).attrs.get("source_index", -1)) for n in ds.names(play)]
+            out.append(max(used, default=-1) + 1)
+        return out[0], out[1]
+
+
+def collect(config: CollectConfig, ground: Callable[[list[str], Scenario], tuple[str, ...]]) -> CollectReport:
+    """Record until the file holds ``config.episodes`` demonstrations and ``config.play``
+    play episodes (counting what an appended file already had)."""
+    from tqdm import tqdm  # noqa: PLC0415
+
+    report = CollectReport()
+    t0 = time.perf_counter()
+    demo_start = 0 if config.scenarios is not None else config.seed
+    play_start = config.seed + PLAY_SEED_OFFSET
+    if config.append and config.out.exists():
+        used_demo, used_play = _resume_points(config.out)
+        demo_start, play_start = max(demo_start, used_demo), max(play_start, used_play)
+    demos = _scenario_stream(config, demo_start)
+    reference = next(_scenario_stream(config, 0))[1]
+    env = SimEnv(control_hz=config.control_hz, render=True)
+    annotator = Annotator(ground)
+    try:
+        env.reset(reference)
+        box_order = annotator.relevant(env, reference)
+        meta = dataset_meta(config.task, config.control_hz, reference.marked, box_order)
+        writer = DatasetWriter(config.out, meta, append=config.append)
+        have_demos, have_play = writer.counts
+        report.wanted = max(0, config.episodes - have_demos)
+        want_play = max(0, config.play - have_play)
+        interrupted = False
+        try:
+            with tqdm(total=report.wanted, desc=f"{config.task} demos", unit="ep", disable=not config.progress) as bar:
+                max_attempts = 2 * report.wanted + 10
+                while report.demos < report.wanted and report.attempts < max_attempts:
+                    try:
+                        index, scenario = next(demos)
+                    except StopIteration:
+                        log.warning("scenario file exhausted after %d episodes", report.demos)
+                        break
+                    report.attempts += 1
+                    episode, ok = run_episode(env, scenario, annotator, box_order, config.max_steps, record_actions=True)
+                    if not ok:
+                        report.failures += 1
+                        log.info("expert failed on %s scenario %d; skipped", scenario.task, index)
+                        continue
+                    episode.attrs["source_index"] = index
+                    writer.add(episode)
+                    report.demos += 1
+                    report.steps += len(episode)
+                    bar.update(1)
+                    bar.set_postfix(steps=report.steps, failed=report.failures)
+            with tqdm(total=want_play, desc=f"{config.task} play", unit="ep", disable=not config.progress) as bar:
+                index = play_start
+                while report.play < want_play:
+                    scenario = sample_scenario(config.task, "test", index)
+                    episode, _ = run_episode(env, scenario, annotator, box_order, config.max_steps, record_actions=False)
+                    episode.attrs["source_index"] = index
+                    index += 1
+                    writer.add(episode, play=True)
+                    report.play += 1
+                    report.steps += len(episode)
+                    bar.update(1)
+        except KeyboardInterrupt:
+            interrupted = True
+        writer.consolidate()
+        if interrupted:
+            raise KeyboardInterrupt
+    finally:
+        env.close()
+        report.seconds = time.perf_counter() - t0
+    return report
+
+
+def packaged_grounder() -> Callable[[list[str], Scenario], tuple[str, ...]]:
+    """Ground prompts with the sentence-embedding model shipped in a PyPI package."""
+    from civil.sim_robot.language import Grounder, LibraryObject  # noqa: PLC0415
+
+    grounder = Grounder()
+
+    def ground(prompts: list[str], scenario: Scenario) -> tuple[str, ...]:
+        library = [LibraryObject(o.name, o.category or o.shape, o.rgba) for o in scenario.scene.objects]
+        return grounder.relevant_objects(prompts, library)
+
+    return ground
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="civil-collect", description="Record demonstrations with markers and language in the simulator.")
+    p.add_argument("--task", required=True, choices=TASKS)
+    p.add_argument("--episodes", type=int, default=40, help="successful demonstrations to record")
+    p.add_argument("--out", type=Path, required=True, help="HDF5 file to write")
+    p.add_argument("--play", type=int, default=0, help="play episodes (no actions) to record")
+    p.add_argument("--seed", type=int, default=0, help="first scenario seed")
+    p.add_argument("--split", choices=SPLITS, default="train", help="scenario distribution")
+    p.add_argument("--scenarios", type=Path, help="a scenario file instead of --split/--seed")
+    p.add_argument("--append", action="store_true", help="continue an existing file")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("civil-collect: not available in this version yet", file=sys.stderr)
-    return 2
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        config = CollectConfig(
+            task=args.task,
+            out=args.out,
+            episodes=args.episodes,
+            play=args.play,
+            seed=args.seed,
+            split=args.split,
+            scenarios=args.scenarios,
+            append=args.append,
+            progress=not args.no_progress,
+        )
+        if config.scenarios is not None:
+            load_scenarios(config.scenarios)  # validate before loading any model
+        report = collect(config, packaged_grounder())
+    except KeyboardInterrupt:
+        print(f"civil-collect: interrupted; {args.out} holds the episodes completed so far (--append continues it)", file=sys.stderr)
+        return 130
+    except (DatasetError, ScenarioError, ValueError, OSError) as exc:
+        print(f"civil-collect: {exc}", file=sys.stderr)
+        return 2
+    rate = report.steps / report.seconds if report.seconds else 0.0
+    print(
+        f"{args.out}: {report.demos} demonstrations, {report.play} play episodes, {report.steps} steps "
+        f"in {report.seconds:.1f} s ({rate:.1f} steps/s); expert failures {report.failures}/{report.attempts}"
+    )
+    if report.demos < report.wanted:
+        print(f"civil-collect: only {report.demos} of {report.wanted} demonstrations succeeded", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":

@@ -42,11 +42,7 @@ from civil.runtime.transport import Latest, ZenohSettings, open_listening_sessio
 from civil.sim_robot.renderer import CAMERAS, RenderProcess
 from civil.sim_robot.scene import Scene, SceneError, default_scene
 from civil.sim_robot.world import (
-    ARM_JOINTS,
-    ARM_TORQUE_NM,
-    FINGER_FORCE_N,
     FINGER_JOINTS,
-    FINGER_OPEN_M,
     HOME_Q,
     PHYSICS_HZ,
     World,
@@ -267,24 +263,8 @@ class SimDriver:
         v = self._tracker.step(target, q).velocity
         if self._mode is DriverMode.STOPPING and np.all(np.abs(v) < REST_VELOCITY):
             self._set_mode(DriverMode.STOPPED)
-        pb.setJointMotorControlArray(
-            self.world.robot,
-            ARM_JOINTS,
-            pb.VELOCITY_CONTROL,
-            targetVelocities=v.tolist(),
-            forces=ARM_TORQUE_NM,
-            physicsClientId=self._client,
-        )
-        width = 0.0 if self._gripper_closed else FINGER_OPEN_M
-        pb.setJointMotorControlArray(
-            self.world.robot,
-            FINGER_JOINTS,
-            pb.POSITION_CONTROL,
-            targetPositions=[width, width],
-            forces=[FINGER_FORCE_N, FINGER_FORCE_N],
-            physicsClientId=self._client,
-        )
-        pb.stepSimulation(physicsClientId=self._client)
+        self.world.command(v, self._gripper_closed)
+        self.world.step()
         self.stats.ticks += 1
         self.stats.sim_time_s += self._dt
 
@@ -334,14 +314,7 @@ class SimDriver:
     def _do_reset(self, req: _Reset) -> None:
         self.world.load_scene(req.scene)
         self.world.reset_arm(HOME_Q, gripper_open=True)
-        pb.setJointMotorControlArray(
-            self.world.robot,
-            ARM_JOINTS,
-            pb.VELOCITY_CONTROL,
-            targetVelocities=[0.0] * N_JOINTS,
-            forces=ARM_TORQUE_NM,
-            physicsClientId=self._client,
-        )
+        self.world.command(np.zeros(N_JOINTS), gripper_closed=False)
         self._tracker.reset(np.zeros(N_JOINTS))
         self._cmd = None
         self._last_cmd_seq = -1

@@ -13,7 +13,7 @@ import numpy as np
 import pybullet as pb
 import pybullet_data
 
-from civil.runtime.limits import N_JOINTS
+from civil.runtime.limits import FRANKA, N_JOINTS
 from civil.sim_robot.scene import ObjectSpec, Scene
 
 ARM_JOINTS = tuple(range(N_JOINTS))  # panda_joint1..7 in pybullet_data's panda.urdf
@@ -53,11 +53,11 @@ class CameraSpec:
         )
 
 
-STATIC_CAMERA = CameraSpec("static", 200, 200, fov_deg=58.0)
+STATIC_CAMERA = CameraSpec("static", 200, 200, fov_deg=52.0)
 EGO_CAMERA = CameraSpec("ego", 84, 84, fov_deg=75.0)
 # The static camera stands across the table from the robot and looks back at it.
-STATIC_EYE = (1.35, 0.0, 0.75)
-STATIC_TARGET = (0.45, 0.0, 0.12)
+STATIC_EYE = (0.98, 0.0, 0.72)
+STATIC_TARGET = (0.36, 0.0, 0.02)
 STATIC_UP = (0.0, 0.0, 1.0)
 # The egocentric camera sits on the hand, 5 cm off the approach axis, looking along it.
 EGO_OFFSET = (0.05, 0.0, 0.03)  # m, in the hand frame
@@ -131,7 +131,78 @@ class World:
         for j in FINGER_JOINTS:
             pb.resetJointState(self.robot, j, width, 0.0, physicsClientId=self.client)
 
+    # ------------------------------------------------------------ acting
+
+    def command(self, velocity: np.ndarray, gripper_closed: bool) -> None:
+        """Set the arm's velocity motors (rad/s) and the fingers' position target."""
+        pb.setJointMotorControlArray(
+            self.robot,
+            ARM_JOINTS,
+            pb.VELOCITY_CONTROL,
+            targetVelocities=np.asarray(velocity, dtype=float).tolist(),
+            forces=ARM_TORQUE_NM,
+            physicsClientId=self.client,
+        )
+        width = 0.0 if gripper_closed else FINGER_OPEN_M
+        pb.setJointMotorControlArray(
+            self.robot,
+            FINGER_JOINTS,
+            pb.POSITION_CONTROL,
+            targetPositions=[width, width],
+            forces=[FINGER_FORCE_N, FINGER_FORCE_N],
+            physicsClientId=self.client,
+        )
+
+    def step(self) -> None:
+        pb.stepSimulation(physicsClientId=self.client)
+
+    def inverse_kinematics(self, position: np.ndarray, yaw: float) -> np.ndarray:
+        """Arm joint positions (rad) that put the grasp point at ``position`` (m) with the
+        gripper pointing down, rotated ``yaw`` rad about world z; within the Franka limits."""
+        lower = [*list(FRANKA.q_min), 0.0, 0.0]
+        upper = [*list(FRANKA.q_max), FINGER_OPEN_M, FINGER_OPEN_M]
+        rest = [*list(HOME_Q), FINGER_OPEN_M, FINGER_OPEN_M]
+        rest[6] = HOME_Q[6] + yaw  # turn the wrist, not the shoulder
+        sol = pb.calculateInverseKinematics(
+            self.robot,
+            GRASP_LINK,
+            np.asarray(position, dtype=float).tolist(),
+            pb.getQuaternionFromEuler((math.pi, 0.0, yaw)),
+            lowerLimits=lower,
+            upperLimits=upper,
+            jointRanges=[u - lo for u, lo in zip(upper, lower, strict=True)],
+            restPoses=rest,
+            maxNumIterations=100,
+            residualThreshold=1e-5,
+            physicsClientId=self.client,
+        )
+        return np.clip(np.asarray(sol[:N_JOINTS]), FRANKA.q_min, FRANKA.q_max)
+
     # ------------------------------------------------------------ reading
+
+    def grasp_pose(self) -> tuple[np.ndarray, float]:
+        """Grasp point position (m) and the gripper's yaw about world z (rad)."""
+        pos, rot = self.link_pose(GRASP_LINK)
+        return pos, math.atan2(rot[1, 0], rot[0, 0])
+
+    def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position (m) and 3x3 rotation of a scene object."""
+        pos, orn = pb.getBasePositionAndOrientation(self.objects[name], physicsClientId=self.client)
+        rot = np.asarray(pb.getMatrixFromQuaternion(orn), dtype=float).reshape(3, 3)
+        return np.asarray(pos, dtype=float), rot
+
+    def in_contact(self, name: str, link: int) -> bool:
+        """Whether a scene object touches the given robot link."""
+        return bool(
+            pb.getContactPoints(
+                self.objects[name], self.robot, -1, link, physicsClientId=self.client
+            )
+        )
+
+    def touching(self, a: str, b: str) -> bool:
+        return bool(
+            pb.getContactPoints(self.objects[a], self.objects[b], physicsClientId=self.client)
+        )
 
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Arm positions (rad), velocities (rad/s), gripper width (m)."""

@@ -1,0 +1,451 @@
+"""The on-disk dataset: HDF5 in robomimic's layout, with CIVIL's extra keys.
+
+The collector writes it and the trainer reads it; this module needs only numpy and h5py
+(no torch, no pybullet). Layout of a finished file::
+
+    /data                       attrs: format_version, task, frame_rate_hz, cameras (JSON:
+                                       size, intrinsics K, extrinsics), marker_dim,
+                                       marked, relevant, state_names, action_names, total
+    /data/demo_N                attrs: num_samples, scenario (JSON), prompts (JSON),
+                                       relevant (JSON), seen, success
+    /data/demo_N/actions        (T, 8) float32   u: 7 joint velocities rad/s + gripper 0/1
+    /data/demo_N/obs/state      (T, 8) float32   x: 7 joint angles rad + gripper width m
+    /data/demo_N/obs/static_image (T, 200, 200, 3) uint8
+    /data/demo_N/obs/ego_image  (T, 84, 84, 3) uint8
+    /data/demo_N/obs/markers    (T, d_b) float32 b: per marked object [x y z rx ry rz] in
+                                       the static camera frame (m, rotation vector rad);
+                                       NaN where the object was not seen
+    /data/demo_N/obs/static_boxes, ego_boxes  (T, K, 4) float32 [x0 y0 x1 y1] px of the
+                                       relevant objects (NaN where not visible)
+    /data/demo_N/obs/static_mask, ego_mask    (T, H, W) uint8: 1 inside those boxes
+    /data/demo_N/obs/ego_pose   (T, 4, 4) float32 world-from-camera of the hand camera
+    /play/play_N/...            the same obs, no actions
+
+Crash safety: while a collection runs, every episode is its own small file in
+``<out>.parts/`` (written to a temporary name, fsynced, renamed), and ``<out>`` is an
+index whose groups are HDF5 external links to them, itself replaced atomically after each
+episode. Whatever kills the collector, ``<out>`` is a readable dataset of the episodes
+completed so far. A clean finish consolidates everything into one self-contained file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+FORMAT_VERSION = 1
+STATE_NAMES = [f"q{i}" for i in range(1, 8)] + ["gripper_width"]
+ACTION_NAMES = [f"dq{i}" for i in range(1, 8)] + ["gripper"]
+IMAGE_KEYS = ("static_image", "ego_image")
+CAMERA_OF = {"static_image": "static", "ego_image": "ego"}
+
+
+class DatasetError(ValueError):
+    """A dataset file that is missing, unreadable, or not in this format."""
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    width: int
+    height: int
+    K: list[list[float]]  # 3x3 intrinsics, px
+    world_from_camera: list[list[float]] | None  # 4x4 for a fixed camera; None if it moves
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"CameraInfo size must be positive, got {self.width}x{self.height}")
+        if np.asarray(self.K).shape != (3, 3):
+            raise ValueError(f"CameraInfo.K must be 3x3, got {np.asarray(self.K).shape}")
+
+
+@dataclass(frozen=True)
+class DatasetMeta:
+    task: str
+    frame_rate_hz: float
+    cameras: dict[str, CameraInfo]
+    marked: tuple[str, ...]  # objects whose marker poses make up b, in order
+    relevant: tuple[str, ...]  # objects whose boxes are stored, in order
+    format_version: int = FORMAT_VERSION
+
+    def __post_init__(self) -> None:
+        if not (self.frame_rate_hz > 0):
+            raise ValueError(f"DatasetMeta.frame_rate_hz must be positive, got {self.frame_rate_hz}")
+        if set(self.cameras) != {"static", "ego"}:
+            raise ValueError(f"DatasetMeta.cameras must be static and ego, got {sorted(self.cameras)}")
+
+    @property
+    def marker_dim(self) -> int:
+        return 6 * len(self.marked)
+
+    def write_attrs(self, attrs: h5py.AttributeManager) -> None:
+        attrs["format_version"] = self.format_version
+        attrs["task"] = self.task
+        attrs["frame_rate_hz"] = self.frame_rate_hz
+        attrs["cameras"] = json.dumps({k: v.__dict__ for k, v in self.cameras.items()})
+        attrs["marker_dim"] = self.marker_dim
+        attrs["marked"] = json.dumps(list(self.marked))
+        attrs["relevant"] = json.dumps(list(self.relevant))
+        attrs["state_names"] = json.dumps(STATE_NAMES)
+        attrs["action_names"] = json.dumps(ACTION_NAMES)
+
+    @classmethod
+    def from_attrs(cls, attrs: h5py.AttributeManager, where: str) -> DatasetMeta:
+        try:
+            version = int(attrs["format_version"])
+            if version != FORMAT_VERSION:
+                raise DatasetError(f"{where}: dataset format {version}, this version reads {FORMAT_VERSION}")
+            cams = json.loads(attrs["cameras"])
+            return cls(
+                task=str(attrs["task"]),
+                frame_rate_hz=float(attrs["frame_rate_hz"]),
+                cameras={k: CameraInfo(**v) for k, v in cams.items()},
+                marked=tuple(json.loads(attrs["marked"])),
+                relevant=tuple(json.loads(attrs["relevant"])),
+            )
+        except KeyError as exc:
+            raise DatasetError(f"{where}: missing dataset attribute {exc}") from None
+        except (TypeError, ValueError, json.JSONDecodeError) as exc:
+            if isinstance(exc, DatasetError):
+                raise
+            raise DatasetError(f"{where}: bad dataset attributes ({exc})") from None
+
+
+@dataclass
+class Episode:
+    """One recorded episode; ``actions`` is None for play data."""
+
+    state: np.ndarray  # (T, 8) float32
+    static_image: np.ndarray  # (T, 200, 200, 3) uint8
+    ego_image: np.ndarray  # (T, 84, 84, 3) uint8
+    markers: np.ndarray  # (T, d_b) float32
+    static_boxes: np.ndarray  # (T, K, 4) float32
+    ego_boxes: np.ndarray  # (T, K, 4) float32
+    static_mask: np.ndarray  # (T, 200, 200) uint8
+    ego_mask: np.ndarray  # (T, 84, 84) uint8
+    ego_pose: np.ndarray  # (T, 4, 4) float32
+    actions: np.ndarray | None = None  # (T, 8) float32
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    OBS_KEYS = (
+        "state",
+        "static_image",
+        "ego_image",
+        "markers",
+        "static_boxes",
+        "ego_boxes",
+        "static_mask",
+        "ego_mask",
+        "ego_pose",
+    )
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+
+# ---------------------------------------------------------------- writing
+
+_COMPRESS = {"static_image", "ego_image", "static_mask", "ego_mask"}
+
+
+def _write_episode(group: h5py.Group, ep: Episode) -> None:
+    obs = group.create_group("obs")
+    for key in Episode.OBS_KEYS:
+        value = np.asarray(getattr(ep, key))
+        if key in _COMPRESS:
+            obs.create_dataset(key, data=value, compression="lzf", chunks=(1, *value.shape[1:]))
+        else:
+            obs.create_dataset(key, data=value)
+    if ep.actions is not None:
+        group.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
+    group.attrs["num_samples"] = len(ep)
+    for k, v in ep.attrs.items():
+        group.attrs[k] = v if isinstance(v, str | int | float | bool | np.generic) else json.dumps(v)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_h5(path: Path) -> tuple[Path, Path]:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    return tmp, path
+
+
+class DatasetWriter:
+    """Adds episodes to a dataset so that an interruption at any moment leaves a
+    readable file with every episode completed so far (see the module docstring)."""
+
+    def __init__(self, path: Path, meta: DatasetMeta, append: bool = False) -> None:
+        self.path = Path(path)
+        self.parts = self.path.with_name(self.path.name + ".parts")
+        self.meta = meta
+        if self.path.exists() and not append:
+            raise DatasetError(f"{self.path} exists: pass --append to continue it, or choose another --out")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.parts.mkdir(exist_ok=True)
+        self._links: dict[str, list[tuple[str, str, str, int]]] = {"data": [], "play": []}
+        if self.path.exists():
+            self._adopt_existing()
+        self._write_index()
+
+    # Existing content: a consolidated file becomes one more part; an index is re-read.
+    def _adopt_existing(self) -> None:
+        try:
+            with h5py.File(self.path, "r") as f:
+                old = DatasetMeta.from_attrs(f["data"].attrs, str(self.path))
+                is_index = bool(f.attrs.get("civil_index", False))
+        except OSError as exc:
+            raise DatasetError(f"{self.path}: not a readable HDF5 file ({exc})") from None
+        for name in ("task", "frame_rate_hz", "marked", "relevant"):
+            if getattr(old, name) != getattr(self.meta, name):
+                raise DatasetError(
+                    f"cannot append: {self.path} has {name}={getattr(old, name)!r}, "
+                    f"this collection {getattr(self.meta, name)!r}"
+                )
+        if not is_index:
+            base = self.parts / f"base-{len(list(self.parts.glob('base-*.h5')))}.h5"
+            os.replace(self.path, base)
+        for stale in self.parts.glob(".*.tmp-*"):
+            stale.unlink()  # a part that was being written when the last run died
+        for part in sorted(self.parts.glob("*.h5")):
+            with h5py.File(part, "r") as f:
+                for top in ("data", "play"):
+                    for name in sorted(f.get(top, {}), key=_episode_number):
+                        n = int(f[f"{top}/{name}"].attrs["num_samples"])
+                        self._links[top].append((name, part.name, f"/{top}/{name}", n))
+
+    def _next_name(self, top: str) -> str:
+        prefix = "demo" if top == "data" else "play"
+        used = [_episode_number(link[0]) for link in self._links[top]]
+        return f"{prefix}_{max(used, default=-1) + 1}"
+
+    def add(self, episode: Episode, play: bool = False) -> str:
+        """Write one episode durably; returns its group name (``demo_N`` or ``play_N``)."""
+        top = "play" if play else "data"
+        if not play and episode.actions is None:
+            raise ValueError("a demonstration needs actions")
+        name = self._next_name(top)
+        tmp, final = _atomic_h5(self.parts / f"{top}-{name}.h5")
+        with h5py.File(tmp, "w") as f:
+            _write_episode(f.create_group(f"{top}/{name}"), episode)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+        _fsync_dir(self.parts)
+        self._links[top].append((name, final.name, f"/{top}/{name}", len(episode)))
+        self._write_index()
+        return name
+
+    def _write_index(self) -> None:
+        tmp, final = _atomic_h5(self.path)
+        with h5py.File(tmp, "w") as f:
+            f.attrs["civil_index"] = True
+            data = f.create_group("data")
+            self.meta.write_attrs(data.attrs)
+            f.create_group("play")
+            for top, links in self._links.items():
+                for name, part, inner, _ in links:
+                    f[f"{top}/{name}"] = h5py.ExternalLink(f"{self.parts.name}/{part}", inner)
+            data.attrs["total"] = sum(link[3] for link in self._links["data"])
+        os.replace(tmp, final)
+        _fsync_dir(self.path.parent)
+
+    @property
+    def counts(self) -> tuple[int, int]:
+        return len(self._links["data"]), len(self._links["play"])
+
+    def consolidate(self) -> None:
+        """Copy every episode into one self-contained file and remove the parts."""
+        tmp, final = _atomic_h5(self.path)
+        with h5py.File(self.path, "r") as src, h5py.File(tmp, "w") as dst:
+            data = dst.create_group("data")
+            for k, v in src["data"].attrs.items():
+                data.attrs[k] = v
+            dst.create_group("play")
+            for top in ("data", "play"):
+                for name in sorted(src[top], key=_episode_number):
+                    src.copy(src[f"{top}/{name}"], dst[top], name=name)
+        os.replace(tmp, final)
+        _fsync_dir(self.path.parent)
+        shutil.rmtree(self.parts)
+
+
+def _episode_number(name: str) -> int:
+    try:
+        return int(name.rsplit("_", 1)[1])
+    except (IndexError, ValueError):
+        return -1
+
+
+# ---------------------------------------------------------------- reading
+
+
+class Dataset:
+    """Read access to a dataset file (finished, or the index of a collection in progress)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DatasetError(f"{self.path}: no such dataset file")
+        try:
+            self._f = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise DatasetError(f"{self.path}: not a readable HDF5 file ({_first(exc)})") from None
+        if "data" not in self._f:
+            self._f.close()
+            raise DatasetError(f"{self.path}: no /data group; not a civil dataset")
+        self.meta = DatasetMeta.from_attrs(self._f["data"].attrs, str(self.path))
+
+    def __enter__(self) -> Dataset:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._f.close()
+
+    def names(self, play: bool = False) -> list[str]:
+        group = self._f.get("play" if play else "data", {})
+        return sorted(group, key=_episode_number)
+
+    def group(self, name: str, play: bool = False) -> h5py.Group:
+        return self._f[f"{'play' if play else 'data'}/{name}"]
+
+    def episode(self, name: str, play: bool = False) -> Episode:
+        g = self.group(name, play)
+        obs = g["obs"]
+        arrays = {k: obs[k][()] for k in Episode.OBS_KEYS}
+        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in g.attrs.items()}
+        actions = g["actions"][()] if "actions" in g else None
+        return Episode(**arrays, actions=actions, attrs=attrs)
+
+    def episodes(self, play: bool = False) -> Iterator[tuple[str, Episode]]:
+        for name in self.names(play):
+            yield name, self.episode(name, play)
+
+
+def _first(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def expected_shapes(meta: DatasetMeta) -> dict[str, tuple[int, ...]]:
+    """Per-step shape and the dtype kind of every key (T excluded)."""
+    s, e = meta.cameras["static"], meta.cameras["ego"]
+    k = len(meta.relevant)
+    return {
+        "state": (len(STATE_NAMES),),
+        "static_image": (s.height, s.width, 3),
+        "ego_image": (e.height, e.width, 3),
+        "markers": (meta.marker_dim,),
+        "static_boxes": (k, 4),
+        "ego_boxes": (k, 4),
+        "static_mask": (s.height, s.width),
+        "ego_mask": (e.height, e.width),
+        "ego_pose": (4, 4),
+        "actions": (len(ACTION_NAMES),),
+    }
+
+
+_DTYPES = {
+    "static_image": np.uint8,
+    "ego_image": np.uint8,
+    "static_mask": np.uint8,
+    "ego_mask": np.uint8,
+}
+_NAN_ALLOWED = {"markers", "static_boxes", "ego_boxes"}
+
+
+def check(path: Path) -> list[str]:
+    """Every problem found in a dataset, one line each; an empty list means it is sound."""
+    try:
+        ds = Dataset(path)
+    except DatasetError as exc:
+        return [str(exc)]
+    problems: list[str] = []
+    with ds:
+        shapes = expected_shapes(ds.meta)
+        if not ds.names():
+            problems.append(f"{path}: no demonstrations in /data")
+        for play in (False, True):
+            for name in ds.names(play):
+                where = f"{'play' if play else 'data'}/{name}"
+                try:
+                    g = ds.group(name, play)
+                    problems.extend(_check_group(g, where, shapes, play))
+                except (KeyError, OSError) as exc:
+                    problems.append(f"{where}: unreadable ({_first(exc)})")
+    return problems
+
+
+def _check_group(g: h5py.Group, where: str, shapes: dict[str, tuple[int, ...]], play: bool) -> list[str]:
+    problems: list[str] = []
+    if "obs" not in g:
+        return [f"{where}: no obs group"]
+    n = g.attrs.get("num_samples")
+    keys = [*Episode.OBS_KEYS] + ([] if play else ["actions"])
+    lengths = {}
+    for key in keys:
+        path = key if key == "actions" else f"obs/{key}"
+        if path not in g:
+            problems.append(f"{where}/{path}: missing")
+            continue
+        d = g[path]
+        lengths[key] = d.shape[0] if d.ndim else 0
+        if d.shape[1:] != shapes[key]:
+            problems.append(f"{where}/{path}: shape {d.shape}, expected (T, {', '.join(map(str, shapes[key]))})")
+            continue
+        want = _DTYPES.get(key, np.float32)
+        if d.dtype != want:
+            problems.append(f"{where}/{path}: dtype {d.dtype}, expected {np.dtype(want)}")
+            continue
+        if want == np.float32 and key not in _NAN_ALLOWED:
+            values = d[()]
+            if not np.all(np.isfinite(values)):
+                problems.append(f"{where}/{path}: {int(np.sum(~np.isfinite(values)))} NaN/inf values")
+    if lengths and len(set(lengths.values())) > 1:
+        detail = ", ".join(f"{k}={v}" for k, v in lengths.items())
+        problems.append(f"{where}: lengths disagree ({detail})")
+    if n is not None and lengths and any(v != n for v in lengths.values()):
+        problems.append(f"{where}: num_samples={n} but arrays have {sorted(set(lengths.values()))} steps")
+    if lengths and min(lengths.values()) == 0:
+        problems.append(f"{where}: empty episode")
+    return problems
+
+
+def info(path: Path) -> str:
+    """A human-readable summary of a dataset."""
+    with Dataset(path) as ds:
+        m = ds.meta
+        demos = [ds.group(n) for n in ds.names()]
+        plays = [ds.group(n, play=True) for n in ds.names(play=True)]
+        steps = [int(g.attrs["num_samples"]) for g in demos]
+        seen = sum(bool(g.attrs.get("seen", False)) for g in demos)
+        lines = [
+            f"{path}",
+            f"  task {m.task}, {m.frame_rate_hz:g} Hz, format {m.format_version}",
+            f"  demonstrations {len(demos)} ({sum(steps)} steps, "
+            f"{min(steps, default=0)}-{max(steps, default=0)} per episode; target region seen: {seen})",
+            f"  play episodes {len(plays)} ({sum(int(g.attrs['num_samples']) for g in plays)} steps)",
+            "  cameras " + ", ".join(f"{k} {v.width}x{v.height}" for k, v in m.cameras.items()),
+            f"  markers d_b={m.marker_dim} on {', '.join(m.marked)}",
+            f"  relevant objects {', '.join(m.relevant)}",
+        ]
+        if demos:
+            prompts = sorted({p for g in demos for p in json.loads(g.attrs.get("prompts", "[]"))})
+            lines.append("  prompts " + " | ".join(prompts))
+            markers = np.concatenate([g["obs/markers"][()] for g in demos])
+            lines.append(f"  marker readings missing (NaN) {np.isnan(markers[:, 0]).mean() * 100:.1f}% of steps")
+        return "\n".join(lines)

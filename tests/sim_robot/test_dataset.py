@@ -1,0 +1,184 @@
+"""The HDF5 dataset: round trip, checks that catch damage, and crash safety."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from civil.sim_robot.dataset import (
+    CameraInfo,
+    Dataset,
+    DatasetError,
+    DatasetMeta,
+    DatasetWriter,
+    Episode,
+    check,
+)
+
+K = [[100.0, 0, 100], [0, 100.0, 100], [0, 0, 1]]
+
+
+def meta() -> DatasetMeta:
+    return DatasetMeta(
+        task="pick",
+        frame_rate_hz=10.0,
+        cameras={"static": CameraInfo(200, 200, K, np.eye(4).tolist()), "ego": CameraInfo(84, 84, K, None)},
+        marked=("red block",),
+        relevant=("red block", "light bulb"),
+    )
+
+
+def episode(t: int, seed: int, play: bool = False) -> Episode:
+    rng = np.random.default_rng(seed)
+    markers = rng.normal(size=(t, 6)).astype(np.float32)
+    markers[::3] = np.nan  # not seen on every third frame
+    return Episode(
+        state=rng.normal(size=(t, 8)).astype(np.float32),
+        static_image=rng.integers(0, 255, (t, 200, 200, 3), dtype=np.uint8),
+        ego_image=rng.integers(0, 255, (t, 84, 84, 3), dtype=np.uint8),
+        markers=markers,
+        static_boxes=np.full((t, 2, 4), np.nan, np.float32),
+        ego_boxes=rng.uniform(0, 84, (t, 2, 4)).astype(np.float32),
+        static_mask=rng.integers(0, 2, (t, 200, 200), dtype=np.uint8),
+        ego_mask=rng.integers(0, 2, (t, 84, 84), dtype=np.uint8),
+        ego_pose=np.tile(np.eye(4, dtype=np.float32), (t, 1, 1)),
+        actions=None if play else rng.normal(size=(t, 8)).astype(np.float32),
+        attrs={"scenario": "{}", "prompts": ["pick up the red block"], "seen": True, "success": True},
+    )
+
+
+def test_round_trip_keeps_every_array_and_nan(tmp_path: Path) -> None:
+    out = tmp_path / "d.hdf5"
+    writer = DatasetWriter(out, meta())
+    eps = [episode(5, 1), episode(7, 2)]
+    for ep in eps:
+        writer.add(ep)
+    writer.add(episode(4, 3, play=True), play=True)
+    writer.consolidate()
+    assert not (tmp_path / "d.hdf5.parts").exists()
+    with Dataset(out) as ds:
+        assert ds.meta == meta()
+        assert ds.names() == ["demo_0", "demo_1"] and ds.names(play=True) == ["play_0"]
+        for (_, got), want in zip(ds.episodes(), eps, strict=True):
+            for key in (*Episode.OBS_KEYS, "actions"):
+                np.testing.assert_array_equal(getattr(got, key), getattr(want, key))
+            assert got.attrs["seen"] is True or got.attrs["seen"] == 1
+        assert ds.episode("play_0", play=True).actions is None
+    with h5py.File(out) as f:  # robomimic layout
+        assert f["data/demo_1/actions"].shape == (7, 8)
+        assert f["data/demo_1/obs/static_image"].shape == (7, 200, 200, 3)
+        assert f["data"].attrs["total"] == 12
+    assert check(out) == []
+
+
+def test_check_reports_wrong_shapes_dtypes_nans_and_lengths(tmp_path: Path) -> None:
+    out = tmp_path / "d.hdf5"
+    writer = DatasetWriter(out, meta())
+    writer.add(episode(5, 1))
+    writer.add(episode(5, 2))
+    writer.add(episode(5, 3))
+    writer.consolidate()
+    with h5py.File(out, "a") as f:
+        del f["data/demo_0/obs/ego_image"]
+        f["data/demo_0/obs/ego_image"] = np.zeros((5, 64, 64, 3), np.uint8)
+        del f["data/demo_1/actions"]
+        f["data/demo_1/actions"] = np.zeros((4, 8), np.float32)
+        f["data/demo_2/obs/state"][2, 3] = np.nan
+    problems = check(out)
+    assert any("demo_0/obs/ego_image: shape (5, 64, 64, 3)" in p for p in problems), problems
+    assert any("demo_1: lengths disagree" in p for p in problems), problems
+    assert any("demo_2/obs/state: 1 NaN" in p for p in problems), problems
+    assert not any("/obs/markers" in p for p in problems)  # NaN is allowed there
+    assert all("\n" not in p for p in problems)
+
+
+def test_check_reports_a_truncated_file(tmp_path: Path) -> None:
+    out = tmp_path / "d.hdf5"
+    writer = DatasetWriter(out, meta())
+    writer.add(episode(5, 1))
+    writer.consolidate()
+    data = out.read_bytes()
+    out.write_bytes(data[: len(data) // 2])
+    problems = check(out)
+    assert len(problems) >= 1
+    assert "d.hdf5" in problems[0]
+    with pytest.raises(DatasetError):
+        Dataset(out)
+
+
+def test_civil_data_check_exits_nonzero_with_one_line_per_problem(tmp_path: Path) -> None:
+    out = tmp_path / "d.hdf5"
+    writer = DatasetWriter(out, meta())
+    writer.add(episode(5, 1))
+    writer.consolidate()
+    ok = subprocess.run([sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    with h5py.File(out, "a") as f:
+        del f["data/demo_0/obs/markers"]
+    bad = subprocess.run([sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)], capture_output=True, text=True)
+    assert bad.returncode == 1
+    assert bad.stdout.strip() == "data/demo_0/obs/markers: missing"
+
+
+def test_existing_file_needs_append_and_append_adds_to_it(tmp_path: Path) -> None:
+    out = tmp_path / "d.hdf5"
+    w = DatasetWriter(out, meta())
+    w.add(episode(5, 1))
+    w.consolidate()
+    with pytest.raises(DatasetError, match="--append"):
+        DatasetWriter(out, meta())
+    other = DatasetMeta(**{**meta().__dict__, "task": "stack"})
+    with pytest.raises(DatasetError, match="task"):
+        DatasetWriter(out, other, append=True)
+    w = DatasetWriter(out, meta(), append=True)
+    assert w.counts == (1, 0)
+    w.add(episode(6, 2))
+    w.consolidate()
+    with Dataset(out) as ds:
+        assert ds.names() == ["demo_0", "demo_1"]
+        assert len(ds.episode("demo_1")) == 6
+    assert check(out) == []
+
+
+WRITER_SCRIPT = textwrap.dedent(
+    """
+    from pathlib import Path
+    from tests.sim_robot.test_dataset import episode, meta
+    from civil.sim_robot.dataset import DatasetWriter
+    w = DatasetWriter(Path({out!r}), meta(), append=True)
+    i = w.counts[0]
+    while True:
+        w.add(episode(20, i))
+        i += 1
+        print(i, flush=True)
+    """
+)
+
+
+def test_kill_9_at_any_moment_leaves_a_readable_file_and_append_continues(tmp_path: Path) -> None:
+    out = tmp_path / "d.hdf5"
+    script = WRITER_SCRIPT.format(out=str(out))
+    root = Path(__file__).parents[2]
+    done_before = 0
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=root)
+        first = proc.stdout.readline()  # at least one more episode written in this run
+        assert first, "writer produced nothing"
+        time.sleep(float(rng.uniform(0.0, 0.4)))  # then die at an arbitrary moment
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert check(out) == [], check(out)
+        with Dataset(out) as ds:
+            n = len(ds.names())
+        assert n >= int(first) > done_before
+        done_before = n
