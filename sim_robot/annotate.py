@@ -55,7 +55,9 @@ def boxes(segmentation: np.ndarray, body_ids: list[int], pad: int = BOX_PAD_PX) 
 
 
 def visible(segmentation: np.ndarray, body_ids: list[int]) -> list[bool]:
-    counts = np.bincount(segmentation[segmentation >= 0].ravel(), minlength=max(body_ids, default=0) + 1)
+    counts = np.bincount(
+        segmentation[segmentation >= 0].ravel(), minlength=max(body_ids, default=0) + 1
+    )
     return [bool(counts[b] >= MIN_VISIBLE_PX) if b < len(counts) else False for b in body_ids]
 
 
@@ -74,7 +76,9 @@ def apply_mask(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return image * mask[..., None].astype(image.dtype)
 
 
-def nearest_objects(marker_positions: list[np.ndarray], objects: dict[str, np.ndarray]) -> list[str]:
+def nearest_objects(
+    marker_positions: list[np.ndarray], objects: dict[str, np.ndarray]
+) -> list[str]:
     """For each marker (world position, m) the name of the object whose centre is nearest:
     the paper also keeps the boxes of the objects a marker sits on."""
     names = list(objects)

@@ -78,7 +78,9 @@ class CollectConfig:
         if self.split not in SPLITS:
             raise ValueError(f"CollectConfig.split must be one of {SPLITS}, got {self.split!r}")
         if self.episodes < 0 or self.play < 0:
-            raise ValueError(f"CollectConfig.episodes and play must be >= 0, got {self.episodes}, {self.play}")
+            raise ValueError(
+                f"CollectConfig.episodes and play must be >= 0, got {self.episodes}, {self.play}"
+            )
         if self.max_steps <= 0:
             raise ValueError(f"CollectConfig.max_steps must be positive, got {self.max_steps}")
 
@@ -109,7 +111,14 @@ class Annotator:
         named.update(nearest_objects(marker_positions, objects))
         return tuple(sorted(named))
 
-    def frame(self, env: SimEnv, obs, scenario: Scenario, relevant: tuple[str, ...], box_order: tuple[str, ...]) -> dict[str, np.ndarray]:
+    def frame(
+        self,
+        env: SimEnv,
+        obs,
+        scenario: Scenario,
+        relevant: tuple[str, ...],
+        box_order: tuple[str, ...],
+    ) -> dict[str, np.ndarray]:
         world = env.world
         marked_ids = [world.objects[n] for n in scenario.marked]
         b = marker_readings(
@@ -131,7 +140,12 @@ class Annotator:
 
 
 def run_episode(
-    env: SimEnv, scenario: Scenario, annotator: Annotator, box_order: tuple[str, ...], max_steps: int, record_actions: bool
+    env: SimEnv,
+    scenario: Scenario,
+    annotator: Annotator,
+    box_order: tuple[str, ...],
+    max_steps: int,
+    record_actions: bool,
 ) -> tuple[Episode, bool]:
     """Run the expert on one scenario; return the recorded episode and whether it succeeded."""
     obs = env.reset(scenario)
@@ -170,13 +184,22 @@ def run_episode(
     return episode, success
 
 
-def dataset_meta(task: str, control_hz: float, marked: tuple[str, ...], relevant: tuple[str, ...]) -> DatasetMeta:
+def dataset_meta(
+    task: str, control_hz: float, marked: tuple[str, ...], relevant: tuple[str, ...]
+) -> DatasetMeta:
     return DatasetMeta(
         task=task,
         frame_rate_hz=control_hz,
         cameras={
-            "static": CameraInfo(STATIC_CAMERA.width, STATIC_CAMERA.height, STATIC_CAMERA.intrinsics().tolist(), static_camera_pose().tolist()),
-            "ego": CameraInfo(EGO_CAMERA.width, EGO_CAMERA.height, EGO_CAMERA.intrinsics().tolist(), None),
+            "static": CameraInfo(
+                STATIC_CAMERA.width,
+                STATIC_CAMERA.height,
+                STATIC_CAMERA.intrinsics().tolist(),
+                static_camera_pose().tolist(),
+            ),
+            "ego": CameraInfo(
+                EGO_CAMERA.width, EGO_CAMERA.height, EGO_CAMERA.intrinsics().tolist(), None
+            ),
         },
         marked=marked,
         relevant=relevant,
@@ -190,7 +213,9 @@ def _scenario_stream(config: CollectConfig, start: int) -> Iterator[tuple[int, S
         scenarios = load_scenarios(config.scenarios)
         wrong = [s.task for s in scenarios if s.task != config.task]
         if wrong:
-            raise ScenarioError(f"{config.scenarios}: holds {wrong[0]!r} scenarios, --task is {config.task!r}")
+            raise ScenarioError(
+                f"{config.scenarios}: holds {wrong[0]!r} scenarios, --task is {config.task!r}"
+            )
         yield from list(enumerate(scenarios))[start:]
         return
     index = start
@@ -209,7 +234,9 @@ def _resume_points(path: Path) -> tuple[int, int]:
         return out[0], out[1]
 
 
-def collect(config: CollectConfig, ground: Callable[[list[str], Scenario], tuple[str, ...]]) -> CollectReport:
+def collect(
+    config: CollectConfig, ground: Callable[[list[str], Scenario], tuple[str, ...]]
+) -> CollectReport:
     """Record until the file holds ``config.episodes`` demonstrations and ``config.play``
     play episodes (counting what an appended file already had)."""
     from tqdm import tqdm  # noqa: PLC0415
@@ -235,7 +262,12 @@ def collect(config: CollectConfig, ground: Callable[[list[str], Scenario], tuple
         want_play = max(0, config.play - have_play)
         interrupted = False
         try:
-            with tqdm(total=report.wanted, desc=f"{config.task} demos", unit="ep", disable=not config.progress) as bar:
+            with tqdm(
+                total=report.wanted,
+                desc=f"{config.task} demos",
+                unit="ep",
+                disable=not config.progress,
+            ) as bar:
                 max_attempts = 2 * report.wanted + 10
                 while report.demos < report.wanted and report.attempts < max_attempts:
                     try:
@@ -244,7 +276,9 @@ def collect(config: CollectConfig, ground: Callable[[list[str], Scenario], tuple
                         log.warning("scenario file exhausted after %d episodes", report.demos)
                         break
                     report.attempts += 1
-                    episode, ok = run_episode(env, scenario, annotator, box_order, config.max_steps, record_actions=True)
+                    episode, ok = run_episode(
+                        env, scenario, annotator, box_order, config.max_steps, record_actions=True
+                    )
                     if not ok:
                         report.failures += 1
                         log.info("expert failed on %s scenario %d; skipped", scenario.task, index)
@@ -255,11 +289,15 @@ def collect(config: CollectConfig, ground: Callable[[list[str], Scenario], tuple
                     report.steps += len(episode)
                     bar.update(1)
                     bar.set_postfix(steps=report.steps, failed=report.failures)
-            with tqdm(total=want_play, desc=f"{config.task} play", unit="ep", disable=not config.progress) as bar:
+            with tqdm(
+                total=want_play, desc=f"{config.task} play", unit="ep", disable=not config.progress
+            ) as bar:
                 index = play_start
                 while report.play < want_play:
                     scenario = sample_scenario(config.task, "test", index)
-                    episode, _ = run_episode(env, scenario, annotator, box_order, config.max_steps, record_actions=False)
+                    episode, _ = run_episode(
+                        env, scenario, annotator, box_order, config.max_steps, record_actions=False
+                    )
                     episode.attrs["source_index"] = index
                     index += 1
                     writer.add(episode, play=True)
@@ -284,14 +322,19 @@ def packaged_grounder() -> Callable[[list[str], Scenario], tuple[str, ...]]:
     grounder = Grounder()
 
     def ground(prompts: list[str], scenario: Scenario) -> tuple[str, ...]:
-        library = [LibraryObject(o.name, o.category or o.shape, o.rgba) for o in scenario.scene.objects]
+        library = [
+            LibraryObject(o.name, o.category or o.shape, o.rgba) for o in scenario.scene.objects
+        ]
         return grounder.relevant_objects(prompts, library)
 
     return ground
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="civil-collect", description="Record demonstrations with markers and language in the simulator.")
+    p = argparse.ArgumentParser(
+        prog="civil-collect",
+        description="Record demonstrations with markers and language in the simulator.",
+    )
     p.add_argument("--task", required=True, choices=TASKS)
     p.add_argument("--episodes", type=int, default=40, help="successful demonstrations to record")
     p.add_argument("--out", type=Path, required=True, help="HDF5 file to write")
@@ -307,7 +350,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
     try:
         config = CollectConfig(
             task=args.task,
@@ -324,7 +370,10 @@ def main(argv: list[str] | None = None) -> int:
             load_scenarios(config.scenarios)  # validate before loading any model
         report = collect(config, packaged_grounder())
     except KeyboardInterrupt:
-        print(f"civil-collect: interrupted; {args.out} holds the episodes completed so far (--append continues it)", file=sys.stderr)
+        print(
+            f"civil-collect: interrupted; {args.out} holds the episodes completed so far (--append continues it)",
+            file=sys.stderr,
+        )
         return 130
     except (DatasetError, ScenarioError, ValueError, OSError) as exc:
         print(f"civil-collect: {exc}", file=sys.stderr)
@@ -335,7 +384,10 @@ def main(argv: list[str] | None = None) -> int:
         f"in {report.seconds:.1f} s ({rate:.1f} steps/s); expert failures {report.failures}/{report.attempts}"
     )
     if report.demos < report.wanted:
-        print(f"civil-collect: only {report.demos} of {report.wanted} demonstrations succeeded", file=sys.stderr)
+        print(
+            f"civil-collect: only {report.demos} of {report.wanted} demonstrations succeeded",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -1,7 +1,7 @@
 """``civil-data``: look into a dataset.
 
-    civil-data info FILE     a summary
-    civil-data check FILE    every problem, one line each; exit 1 if there is any
+civil-data info FILE     a summary
+civil-data check FILE    every problem, one line each; exit 1 if there is any
 """
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ from civil.sim_robot.dataset import DatasetError, check, info
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="civil-data", description="Summarise or check a civil dataset.")
+    p = argparse.ArgumentParser(
+        prog="civil-data", description="Summarise or check a civil dataset."
+    )
     p.add_argument("command", choices=("info", "check"))
     p.add_argument("file", type=Path)
     args = p.parse_args(argv)

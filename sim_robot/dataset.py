@@ -77,9 +77,13 @@ class DatasetMeta:
 
     def __post_init__(self) -> None:
         if not (self.frame_rate_hz > 0):
-            raise ValueError(f"DatasetMeta.frame_rate_hz must be positive, got {self.frame_rate_hz}")
+            raise ValueError(
+                f"DatasetMeta.frame_rate_hz must be positive, got {self.frame_rate_hz}"
+            )
         if set(self.cameras) != {"static", "ego"}:
-            raise ValueError(f"DatasetMeta.cameras must be static and ego, got {sorted(self.cameras)}")
+            raise ValueError(
+                f"DatasetMeta.cameras must be static and ego, got {sorted(self.cameras)}"
+            )
 
     @property
     def marker_dim(self) -> int:
@@ -101,7 +105,9 @@ class DatasetMeta:
         try:
             version = int(attrs["format_version"])
             if version != FORMAT_VERSION:
-                raise DatasetError(f"{where}: dataset format {version}, this version reads {FORMAT_VERSION}")
+                raise DatasetError(
+                    f"{where}: dataset format {version}, this version reads {FORMAT_VERSION}"
+                )
             cams = json.loads(attrs["cameras"])
             return cls(
                 task=str(attrs["task"]),
@@ -167,7 +173,9 @@ def _write_episode(group: h5py.Group, ep: Episode) -> None:
         group.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
     group.attrs["num_samples"] = len(ep)
     for k, v in ep.attrs.items():
-        group.attrs[k] = v if isinstance(v, str | int | float | bool | np.generic) else json.dumps(v)
+        group.attrs[k] = (
+            v if isinstance(v, str | int | float | bool | np.generic) else json.dumps(v)
+        )
 
 
 def _fsync_dir(path: Path) -> None:
@@ -192,7 +200,9 @@ class DatasetWriter:
         self.parts = self.path.with_name(self.path.name + ".parts")
         self.meta = meta
         if self.path.exists() and not append:
-            raise DatasetError(f"{self.path} exists: pass --append to continue it, or choose another --out")
+            raise DatasetError(
+                f"{self.path} exists: pass --append to continue it, or choose another --out"
+            )
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.parts.mkdir(exist_ok=True)
         self._links: dict[str, list[tuple[str, str, str, int]]] = {"data": [], "play": []}
@@ -390,7 +400,9 @@ def check(path: Path) -> list[str]:
     return problems
 
 
-def _check_group(g: h5py.Group, where: str, shapes: dict[str, tuple[int, ...]], play: bool) -> list[str]:
+def _check_group(
+    g: h5py.Group, where: str, shapes: dict[str, tuple[int, ...]], play: bool
+) -> list[str]:
     problems: list[str] = []
     if "obs" not in g:
         return [f"{where}: no obs group"]
@@ -405,7 +417,9 @@ def _check_group(g: h5py.Group, where: str, shapes: dict[str, tuple[int, ...]], 
         d = g[path]
         lengths[key] = d.shape[0] if d.ndim else 0
         if d.shape[1:] != shapes[key]:
-            problems.append(f"{where}/{path}: shape {d.shape}, expected (T, {', '.join(map(str, shapes[key]))})")
+            problems.append(
+                f"{where}/{path}: shape {d.shape}, expected (T, {', '.join(map(str, shapes[key]))})"
+            )
             continue
         want = _DTYPES.get(key, np.float32)
         if d.dtype != want:
@@ -414,12 +428,16 @@ def _check_group(g: h5py.Group, where: str, shapes: dict[str, tuple[int, ...]], 
         if want == np.float32 and key not in _NAN_ALLOWED:
             values = d[()]
             if not np.all(np.isfinite(values)):
-                problems.append(f"{where}/{path}: {int(np.sum(~np.isfinite(values)))} NaN/inf values")
+                problems.append(
+                    f"{where}/{path}: {int(np.sum(~np.isfinite(values)))} NaN/inf values"
+                )
     if lengths and len(set(lengths.values())) > 1:
         detail = ", ".join(f"{k}={v}" for k, v in lengths.items())
         problems.append(f"{where}: lengths disagree ({detail})")
     if n is not None and lengths and any(v != n for v in lengths.values()):
-        problems.append(f"{where}: num_samples={n} but arrays have {sorted(set(lengths.values()))} steps")
+        problems.append(
+            f"{where}: num_samples={n} but arrays have {sorted(set(lengths.values()))} steps"
+        )
     if lengths and min(lengths.values()) == 0:
         problems.append(f"{where}: empty episode")
     return problems
@@ -447,5 +465,7 @@ def info(path: Path) -> str:
             prompts = sorted({p for g in demos for p in json.loads(g.attrs.get("prompts", "[]"))})
             lines.append("  prompts " + " | ".join(prompts))
             markers = np.concatenate([g["obs/markers"][()] for g in demos])
-            lines.append(f"  marker readings missing (NaN) {np.isnan(markers[:, 0]).mean() * 100:.1f}% of steps")
+            lines.append(
+                f"  marker readings missing (NaN) {np.isnan(markers[:, 0]).mean() * 100:.1f}% of steps"
+            )
         return "\n".join(lines)

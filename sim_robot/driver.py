@@ -12,12 +12,12 @@ Threads and processes, and who owns what:
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import math
 import queue
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +41,7 @@ from civil.runtime.smoothing import VelocityTracker
 from civil.runtime.transport import Latest, ZenohSettings, open_listening_session
 from civil.sim_robot.renderer import CAMERAS, RenderProcess
 from civil.sim_robot.scene import Scene, SceneError, default_scene
+from civil.sim_robot.tasks import Scenario, ScenarioError, SuccessDetector, place_scenario
 from civil.sim_robot.world import (
     FINGER_JOINTS,
     HOME_Q,
@@ -122,6 +123,7 @@ class DriverStats:
 @dataclass
 class _Reset:
     scene: Scene
+    scenario: Scenario | None = None
     done: threading.Event = field(default_factory=threading.Event)
     episode: int = 0
 
@@ -142,12 +144,11 @@ class SimDriver:
         self,
         config: DriverConfig,
         scene: Scene | None = None,
-        success: Callable[[World], bool] | None = None,
     ) -> None:
         self.config = config
         self.keys = Keys(config.robot)
         self.stats = DriverStats()
-        self._success_fn = success
+        self._detector: SuccessDetector | None = None
         self._stop = threading.Event()
         self._requests: queue.SimpleQueue[_Reset | _Snapshot] = queue.SimpleQueue()
         self._dt = 1.0 / config.physics_hz
@@ -312,13 +313,19 @@ class SimDriver:
                 req.done.set()
 
     def _do_reset(self, req: _Reset) -> None:
-        self.world.load_scene(req.scene)
-        self.world.reset_arm(HOME_Q, gripper_open=True)
-        self.world.command(np.zeros(N_JOINTS), gripper_closed=False)
+        if req.scenario is not None:
+            place_scenario(self.world, req.scenario)
+            self._detector = SuccessDetector(req.scenario)
+        else:
+            self.world.load_scene(req.scene)
+            self.world.reset_arm(HOME_Q, gripper_open=True)
+            self._detector = None
+        gripper_closed = req.scenario is not None and bool(req.scenario.in_gripper)
+        self.world.command(np.zeros(N_JOINTS), gripper_closed=gripper_closed)
         self._tracker.reset(np.zeros(N_JOINTS))
         self._cmd = None
         self._last_cmd_seq = -1
-        self._gripper_closed = False
+        self._gripper_closed = gripper_closed
         self._tripped = False
         self._episode += 1
         self._scene_version += 1
@@ -338,7 +345,7 @@ class SimDriver:
         self.stats.states_published += 1
 
     def _publish_status(self) -> None:
-        success = bool(self._success_fn(self.world)) if self._success_fn is not None else False
+        success = self._detector.update(self.world) if self._detector is not None else False
         self._status_seq += 1
         msg = DriverStatus(
             seq=self._status_seq,
@@ -363,14 +370,14 @@ class SimDriver:
             raw = query.payload.to_bytes() if query.payload is not None else b""
             request = ResetRequest.decode(raw)
             seq = request.seq
-            scene = Scene.from_json(request.scene) if request.scene else default_scene()
-        except (ProtocolError, SceneError) as exc:
+            scene, scenario = _parse_reset(request.scene)
+        except (ProtocolError, SceneError, ScenarioError) as exc:
             query.reply(
                 query.key_expr,
                 ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode(),
             )
             return
-        job = _Reset(scene)
+        job = _Reset(scene, scenario)
         self._requests.put(job)
         if not job.done.wait(timeout=5.0):
             reply = ResetReply(
@@ -393,8 +400,9 @@ class SimDriver:
         while not self._stop.is_set():
             snap = _Snapshot()
             self._requests.put(snap)
-            if not snap.done.wait(timeout=1.0):
-                continue
+            while not snap.done.wait(timeout=0.02):
+                if self._stop.is_set():
+                    return
             assert snap.poses is not None and snap.scene is not None
             if snap.scene_version != rendered_version:
                 self._render.set_scene(snap.scene)
@@ -423,3 +431,17 @@ class SimDriver:
                 self._stop.wait(delay)
             else:
                 next_frame = time.monotonic()
+
+
+def _parse_reset(text: str) -> tuple[Scene, Scenario | None]:
+    """A reset request's document: empty (the default scene), a scene, or a task scenario."""
+    if not text:
+        return default_scene(), None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"reset document is not valid JSON: {exc}") from None
+    if isinstance(doc, dict) and "task" in doc:
+        scenario = Scenario.from_dict(doc)
+        return scenario.scene, scenario
+    return Scene.from_dict(doc), None

@@ -16,12 +16,10 @@ import pybullet as pb
 from civil.runtime.limits import N_JOINTS
 from civil.runtime.smoothing import VelocityTracker
 from civil.sim_robot.scene import Scene
-from civil.sim_robot.tasks import BLOCK, Scenario, SuccessDetector
+from civil.sim_robot.tasks import Scenario, SuccessDetector, place_scenario
 from civil.sim_robot.world import (
     EGO_CAMERA,
     FINGER_JOINTS,
-    GRASP_LINK,
-    HOME_Q,
     PHYSICS_HZ,
     STATIC_CAMERA,
     World,
@@ -48,24 +46,6 @@ class Observation:
     def state(self) -> np.ndarray:
         """x: 7 joint positions (rad) and the gripper width (m)."""
         return np.append(self.q, self.gripper_width).astype(np.float32)
-
-
-def place_scenario(world: World, scenario: Scenario) -> None:
-    """Load a scenario's scene, home the arm, and put a held object between the fingers."""
-    world.load_scene(scenario.scene)
-    world.reset_arm(HOME_Q, gripper_open=not scenario.in_gripper)
-    if scenario.in_gripper:
-        pos, _ = world.link_pose(GRASP_LINK)
-        _, yaw = world.grasp_pose()
-        body = world.objects[scenario.in_gripper]
-        pb.resetBasePositionAndOrientation(
-            body, pos + np.array([0.0, 0.0, 0.01]), pb.getQuaternionFromEuler((0, 0, yaw)), physicsClientId=world.client
-        )
-        for j in FINGER_JOINTS:
-            pb.resetJointState(world.robot, j, BLOCK / 2, 0.0, physicsClientId=world.client)
-        world.command(np.zeros(N_JOINTS), gripper_closed=True)
-        for _ in range(24):
-            world.step()
 
 
 class SimEnv:
@@ -106,7 +86,9 @@ class SimEnv:
             ego = np.zeros((EGO_CAMERA.height, EGO_CAMERA.width, 3), np.uint8)
             static_seg = np.full(static.shape[:2], -1, np.int32)
             ego_seg = np.full(ego.shape[:2], -1, np.int32)
-        return Observation(static, ego, static_seg, ego_seg, self._static_pose, ego_pose, q, dq, width)
+        return Observation(
+            static, ego, static_seg, ego_seg, self._static_pose, ego_pose, q, dq, width
+        )
 
     def step(self, action: np.ndarray) -> None:
         """Apply one action for one control period."""
@@ -130,4 +112,3 @@ class SimEnv:
 
     def close(self) -> None:
         pb.disconnect(self.client)
-

@@ -27,9 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pybullet as pb
 
+from civil.runtime.limits import N_JOINTS
 from civil.sim_robot.scene import ObjectSpec, Scene, SceneError
-from civil.sim_robot.world import FINGER_JOINTS, World
+from civil.sim_robot.world import FINGER_JOINTS, GRASP_LINK, HOME_Q, World
 
 TASKS = ("pick", "light", "stack")
 SPLITS = ("train", "test")
@@ -40,7 +42,12 @@ MIN_GAP = 0.10  # m between object centres on the table
 BULB = "light bulb"
 LIGHT_ON_RGBA = (1.0, 0.85, 0.1, 1.0)
 LIGHT_OFF_RGBA = (0.55, 0.55, 0.6, 1.0)
-TOY_ON_RGBA = (1.0, 0.45, 0.0, 1.0)  # orange: what the toy block shows with the light on in training
+TOY_ON_RGBA = (
+    1.0,
+    0.45,
+    0.0,
+    1.0,
+)  # orange: what the toy block shows with the light on in training
 TOY_OFF_RGBA = (0.45, 0.1, 0.65, 1.0)  # purple
 LIFT_HEIGHT = 0.10  # m the red block's bottom must clear the table for a pick
 BUTTON_HEIGHT = 0.02
@@ -60,7 +67,8 @@ class Region:
 
     def contains(self, p: tuple[float, ...] | np.ndarray, tol: float = 1e-9) -> bool:
         return (
-            self.x[0] - tol <= p[0] <= self.x[1] + tol and self.y[0] - tol <= p[1] <= self.y[1] + tol
+            self.x[0] - tol <= p[0] <= self.x[1] + tol
+            and self.y[0] - tol <= p[1] <= self.y[1] + tol
         )
 
     def sample(self, rng: np.random.Generator) -> tuple[float, float]:
@@ -189,8 +197,12 @@ def load_scenarios(path: Path) -> list[Scenario]:
     if not isinstance(doc, dict) or not isinstance(doc.get("scenarios"), list):
         raise ScenarioError(f'{path}: expected {{"format": 1, "scenarios": [...]}}')
     if doc.get("format") != SCENARIO_FORMAT:
-        raise ScenarioError(f"{path}: format {doc.get('format')!r}, this version reads {SCENARIO_FORMAT}")
-    out = [Scenario.from_dict(s, where=f"{path} scenario {i}") for i, s in enumerate(doc["scenarios"])]
+        raise ScenarioError(
+            f"{path}: format {doc.get('format')!r}, this version reads {SCENARIO_FORMAT}"
+        )
+    out = [
+        Scenario.from_dict(s, where=f"{path} scenario {i}") for i, s in enumerate(doc["scenarios"])
+    ]
     if not out:
         raise ScenarioError(f"{path}: holds no scenarios")
     return out
@@ -199,7 +211,13 @@ def load_scenarios(path: Path) -> list[Scenario]:
 # ---------------------------------------------------------------- sampling
 
 
-def _block(name: str, xy: tuple[float, float], rgba: tuple, rng: np.random.Generator, category: str = "block") -> ObjectSpec:
+def _block(
+    name: str,
+    xy: tuple[float, float],
+    rgba: tuple,
+    rng: np.random.Generator,
+    category: str = "block",
+) -> ObjectSpec:
     return ObjectSpec(
         name,
         position=(xy[0], xy[1], BLOCK / 2),
@@ -211,8 +229,24 @@ def _block(name: str, xy: tuple[float, float], rgba: tuple, rng: np.random.Gener
 
 def _lamp(light_on: bool) -> tuple[ObjectSpec, ...]:
     return (
-        ObjectSpec("lamp post", shape="cylinder", size=(0.02, 0.02, 0.16), position=LAMP_XY + (0.08,), rgba=(0.3, 0.3, 0.3, 1), mass=0.0, category="post"),
-        ObjectSpec(BULB, shape="sphere", size=(0.06, 0.06, 0.06), position=LAMP_XY + (0.19,), rgba=LIGHT_ON_RGBA if light_on else LIGHT_OFF_RGBA, mass=0.0, category="light bulb"),
+        ObjectSpec(
+            "lamp post",
+            shape="cylinder",
+            size=(0.02, 0.02, 0.16),
+            position=(*LAMP_XY, 0.08),
+            rgba=(0.3, 0.3, 0.3, 1),
+            mass=0.0,
+            category="post",
+        ),
+        ObjectSpec(
+            BULB,
+            shape="sphere",
+            size=(0.06, 0.06, 0.06),
+            position=(*LAMP_XY, 0.19),
+            rgba=LIGHT_ON_RGBA if light_on else LIGHT_OFF_RGBA,
+            mass=0.0,
+            category="light bulb",
+        ),
     )
 
 
@@ -252,11 +286,17 @@ class _Placer:
 
 PICK_PROMPTS = ("pick up the red block", "grab the red one", "lift the red cube off the table")
 LIGHT_PROMPTS = (
-    ("press the green button if the light is on, the blue button if it is off", "look at the light bulb"),
+    (
+        "press the green button if the light is on, the blue button if it is off",
+        "look at the light bulb",
+    ),
     ("push the green or the blue button depending on the lamp", "watch the bulb"),
 )
 STACK_PROMPTS = (
-    ("put the red block on the blue block if the light is on, else on the pink block", "look at the light bulb"),
+    (
+        "put the red block on the blue block if the light is on, else on the pink block",
+        "look at the light bulb",
+    ),
     ("stack it on the blue or the pink block depending on the lamp", "watch the bulb"),
 )
 
@@ -280,7 +320,14 @@ def _pick(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         _block("red block", red, (0.85, 0.1, 0.1, 1), rng),
         _block("green block", green, (0.1, 0.7, 0.2, 1), rng),
         _block("blue block", place.sample(), (0.1, 0.2, 0.85, 1), rng),
-        ObjectSpec("yellow ball", shape="sphere", size=(0.05,) * 3, position=(*place.sample(), 0.025), rgba=(0.9, 0.85, 0.1, 1), category="ball"),
+        ObjectSpec(
+            "yellow ball",
+            shape="sphere",
+            size=(0.05,) * 3,
+            position=(*place.sample(), 0.025),
+            rgba=(0.9, 0.85, 0.1, 1),
+            category="ball",
+        ),
         *_lamp(light_on),
     )
     seen = any(r.contains(red) for r in PICK_SEEN)
@@ -343,11 +390,20 @@ def _stack(split: str, seed: int, rng: np.random.Generator) -> Scenario:
     pink = place.sample(region, gap=0.12)
     target = "blue block" if light_on else "pink block"
     objects = (
-        _block("red block", (0.31, 0.0), (0.85, 0.1, 0.1, 1), rng),  # moved into the gripper at reset
+        _block(
+            "red block", (0.31, 0.0), (0.85, 0.1, 0.1, 1), rng
+        ),  # moved into the gripper at reset
         _block("blue block", blue, (0.1, 0.2, 0.85, 1), rng),
         _block("pink block", pink, (1.0, 0.45, 0.7, 1), rng),
         _block("toy block", place.sample(), _toy_rgba(split, light_on, rng), rng),
-        ObjectSpec("yellow ball", shape="sphere", size=(0.05,) * 3, position=(*place.sample(), 0.025), rgba=(0.9, 0.85, 0.1, 1), category="ball"),
+        ObjectSpec(
+            "yellow ball",
+            shape="sphere",
+            size=(0.05,) * 3,
+            position=(*place.sample(), 0.025),
+            rgba=(0.9, 0.85, 0.1, 1),
+            category="ball",
+        ),
         *_lamp(light_on),
     )
     return Scenario(
@@ -381,6 +437,27 @@ def sample_scenario(task: str, split: str, seed: int) -> Scenario:
 def scenario_set(task: str, split: str, seed: int, n: int) -> list[Scenario]:
     """``n`` scenarios with consecutive seeds from ``seed``."""
     return [sample_scenario(task, split, seed + i) for i in range(n)]
+
+
+def place_scenario(world: World, scenario: Scenario) -> None:
+    """Load a scenario's scene, home the arm, and put a held object between the fingers."""
+    world.load_scene(scenario.scene)
+    world.reset_arm(HOME_Q, gripper_open=not scenario.in_gripper)
+    if scenario.in_gripper:
+        pos, _ = world.link_pose(GRASP_LINK)
+        _, yaw = world.grasp_pose()
+        body = world.objects[scenario.in_gripper]
+        pb.resetBasePositionAndOrientation(
+            body,
+            pos + np.array([0.0, 0.0, 0.01]),
+            pb.getQuaternionFromEuler((0, 0, yaw)),
+            physicsClientId=world.client,
+        )
+        for j in FINGER_JOINTS:
+            pb.resetJointState(world.robot, j, BLOCK / 2, 0.0, physicsClientId=world.client)
+        world.command(np.zeros(N_JOINTS), gripper_closed=True)
+        for _ in range(24):
+            world.step()
 
 
 # ---------------------------------------------------------------- success

@@ -31,7 +31,10 @@ def meta() -> DatasetMeta:
     return DatasetMeta(
         task="pick",
         frame_rate_hz=10.0,
-        cameras={"static": CameraInfo(200, 200, K, np.eye(4).tolist()), "ego": CameraInfo(84, 84, K, None)},
+        cameras={
+            "static": CameraInfo(200, 200, K, np.eye(4).tolist()),
+            "ego": CameraInfo(84, 84, K, None),
+        },
         marked=("red block",),
         relevant=("red block", "light bulb"),
     )
@@ -52,7 +55,12 @@ def episode(t: int, seed: int, play: bool = False) -> Episode:
         ego_mask=rng.integers(0, 2, (t, 84, 84), dtype=np.uint8),
         ego_pose=np.tile(np.eye(4, dtype=np.float32), (t, 1, 1)),
         actions=None if play else rng.normal(size=(t, 8)).astype(np.float32),
-        attrs={"scenario": "{}", "prompts": ["pick up the red block"], "seen": True, "success": True},
+        attrs={
+            "scenario": "{}",
+            "prompts": ["pick up the red block"],
+            "seen": True,
+            "success": True,
+        },
     )
 
 
@@ -120,11 +128,19 @@ def test_civil_data_check_exits_nonzero_with_one_line_per_problem(tmp_path: Path
     writer = DatasetWriter(out, meta())
     writer.add(episode(5, 1))
     writer.consolidate()
-    ok = subprocess.run([sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)], capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0, ok.stdout + ok.stderr
     with h5py.File(out, "a") as f:
         del f["data/demo_0/obs/markers"]
-    bad = subprocess.run([sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)], capture_output=True, text=True)
+    bad = subprocess.run(
+        [sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 1
     assert bad.stdout.strip() == "data/demo_0/obs/markers: missing"
 
@@ -171,7 +187,9 @@ def test_kill_9_at_any_moment_leaves_a_readable_file_and_append_continues(tmp_pa
     done_before = 0
     rng = np.random.default_rng(0)
     for _ in range(6):
-        proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=root)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=root
+        )
         first = proc.stdout.readline()  # at least one more episode written in this run
         assert first, "writer produced nothing"
         time.sleep(float(rng.uniform(0.0, 0.4)))  # then die at an arbitrary moment

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -203,3 +204,21 @@ def test_driver_exits_within_a_second_on_signals(sig: str) -> None:
     took = d.stop(getattr(signal, sig))
     assert d.proc.returncode == 0, d.proc.stderr.read().decode()[-1000:]
     assert took < 1.0
+
+
+def test_reset_accepts_a_task_scenario(driver: DriverProcess, session) -> None:
+    from civil.sim_robot.tasks import sample_scenario
+
+    scenario = sample_scenario("stack", "test", 4)
+    status = Recorder(session, driver.keys.status, DriverStatus.decode)
+    reply = reset(session, driver.keys, scenario.to_json(), seq=7)
+    assert reply.ok, reply.message
+    time.sleep(0.5)
+    state = Latest(session, driver.keys.state, JointState.decode).wait(2.0)
+    assert state.gripper_width == pytest.approx(0.05, abs=0.006)  # the red block is held
+    last = status.items[-1]
+    assert last.episode == reply.episode and not last.success and last.mode is DriverMode.IDLE
+    doc = scenario.to_dict()
+    doc["target"] = "purple cow"
+    bad = reset(session, driver.keys, json.dumps(doc), seq=8)
+    assert not bad.ok and "purple cow" in bad.message
