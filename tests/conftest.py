@@ -10,6 +10,7 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -97,3 +98,16 @@ def reset(session, keys: Keys, scene: str = "", seq: int = 1) -> ResetReply:
     assert len(replies) == 1, replies
     assert replies[0].ok is not None, replies[0].err
     return ResetReply.decode(replies[0].ok.payload.to_bytes())
+
+
+@pytest.fixture(scope="session")
+def tiny_pick_dataset(tmp_path_factory) -> Path:
+    """A small real dataset: 6 pick demonstrations and 2 play episodes, collected with the
+    real simulator, expert and language grounding."""
+    from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder
+
+    out = tmp_path_factory.mktemp("data") / "pick.hdf5"
+    collect(
+        CollectConfig(task="pick", out=out, episodes=6, play=2, progress=False), packaged_grounder()
+    )
+    return out

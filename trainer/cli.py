@@ -1,13 +1,127 @@
-"""``civil-train``: train the CIVIL networks (not available in this version yet)."""
+"""``civil-train``: train the causal encoders, the policy transformer and the action network.
+
+    civil-train DATA.hdf5 --method civil|bc|explicit|implicit --preset fast|paper --out model.pt
+                [--epochs N] [--phase2-epochs N] [--seed S] [--init-weights FILE]
+
+Under ``torchrun --nproc_per_node N -m civil.trainer ...`` it trains with
+DistributedDataParallel and rank 0 writes the checkpoint.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
+import math
 import sys
+from pathlib import Path
+
+from civil.sim_robot.dataset import DatasetError
+from civil.trainer.config import METHODS, PRESETS, preset
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="civil-train", description="Train a CIVIL policy (or a baseline) from a dataset."
+    )
+    p.add_argument("data", type=Path, help="dataset written by civil-collect")
+    p.add_argument("--method", choices=METHODS, default="civil")
+    p.add_argument("--preset", choices=PRESETS, default="fast")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint to write (model.pt)")
+    p.add_argument(
+        "--epochs", type=int, help="phase-1 epochs (phase 2 scales with it unless given)"
+    )
+    p.add_argument("--phase2-epochs", type=int)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--init-weights", type=Path, help="a torchvision ResNet-18 state_dict file (paper preset)"
+    )
+    p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
+    p.add_argument("--no-bf16", action="store_true", help="train in float32")
+    p.add_argument("--no-progress", action="store_true")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("civil-train: not available in this version yet", file=sys.stderr)
-    return 2
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    import torch  # noqa: PLC0415
+
+    from civil.trainer.checkpoint import save_checkpoint  # noqa: PLC0415
+    from civil.trainer.plot import plot_history  # noqa: PLC0415
+    from civil.trainer.train import TrainingError, init_distributed, train  # noqa: PLC0415
+
+    try:
+        overrides: dict = {"seed": args.seed, "bf16": not args.no_bf16, "threads": args.threads}
+        base = preset(args.preset, args.method)
+        if args.epochs is not None:
+            overrides["epochs"] = args.epochs
+            overrides["phase2_epochs"] = (
+                max(1, round(args.epochs * base.phase2_epochs / base.epochs))
+                if base.phase2_epochs
+                else 0
+            )
+        if args.phase2_epochs is not None:
+            overrides["phase2_epochs"] = args.phase2_epochs
+        config = preset(args.preset, args.method, **overrides)
+        init = None
+        if args.init_weights is not None:
+            if not args.init_weights.is_file():
+                raise FileNotFoundError(f"--init-weights {args.init_weights}: no such file")
+            try:
+                init = torch.load(args.init_weights, map_location="cpu", weights_only=True)
+            except Exception as exc:
+                raise TrainingError(
+                    f"--init-weights {args.init_weights}: not a loadable state_dict ({type(exc).__name__})"
+                ) from None
+            if not isinstance(init, dict):
+                raise TrainingError(f"--init-weights {args.init_weights}: not a state_dict")
+        distributed = init_distributed()
+        rank = torch.distributed.get_rank() if distributed else 0
+        progress = None if args.no_progress or rank != 0 else _progress_bar()
+        result = train(args.data, config, progress=progress, init_weights=init)
+        if progress is not None:
+            progress.close()
+        if rank == 0:
+            save_checkpoint(args.out, result.model, config, result.meta, result.history)
+            plot_history(
+                result.history,
+                args.out.with_suffix(".png"),
+                f"{args.method} ({args.preset}) on {args.data.name}",
+            )
+            best = min(v for v in result.history["val_action_mse"] if math.isfinite(v))
+            print(
+                f"{args.out}: {args.method}/{args.preset}, {result.seconds:.0f} s, best validation action MSE {best:.4f}"
+            )
+        if distributed:
+            torch.distributed.destroy_process_group()
+    except (DatasetError, TrainingError, ValueError, FileNotFoundError) as exc:
+        print(f"civil-train: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+class _progress_bar:  # noqa: N801 (a callable object used like a function)
+    """A tqdm bar over all epochs of both phases, with the latest losses."""
+
+    def __init__(self) -> None:
+        from tqdm import tqdm  # noqa: PLC0415
+
+        self._tqdm = tqdm
+        self._bar = None
+        self._phase = ""
+
+    def __call__(self, phase: str, epoch: int, total: int, losses: dict[str, float]) -> None:
+        if phase != self._phase:
+            if self._bar is not None:
+                self._bar.close()
+            self._bar = self._tqdm(total=total, desc=phase, unit="epoch")
+            self._phase = phase
+        self._bar.update(1)
+        self._bar.set_postfix({k: f"{v:.4f}" for k, v in losses.items()})
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,475 @@
+"""Export a checkpoint to the ONNX files and metadata the runtime runs (see
+``civil.runtime.model_dir`` for the contract), with parity checks against torch.
+
+Three graphs, batch size 1, fixed shapes, opset 17:
+- ``static_encoder.onnx``: uint8 (1, H, W, 3) -> explicit (1, d_b) [normalised, the
+  policy's input], implicit (1, ds), markers (1, d_b) [phi_explicit in marker units: m and
+  rad in the static camera frame, for display];
+- ``ego_encoder.onnx``: uint8 (1, h, w, 3) -> ego (1, de);
+- ``policy.onnx``: state (1, T, 8) rad and m, explicit (1, T, d_b), static (1, T, ds),
+  ego (1, T, de) -> action (1, 8): 7 joint velocities rad/s and the gripper command.
+Resizing, scaling, layout and normalisation are inside the graphs. The encoders are the
+ones the robot runs: the causal encoders c_lambda for CIVIL and the implicit ablation,
+f_psi for BC and the explicit ablation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import shutil
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from civil.runtime import __version__
+from civil.runtime.limits import FRANKA
+from civil.runtime.model_dir import (
+    META_FILE,
+    MODEL_FORMAT,
+    ROLES,
+    GraphSpec,
+    ModelDirError,
+    TensorSpec,
+    canonical,
+    sha256_file,
+    verify,
+)
+from civil.trainer.checkpoint import Checkpoint, load_checkpoint
+from civil.trainer.model import CivilModel, Encoders
+
+log = logging.getLogger(__name__)
+
+OPSET = 17
+# Largest |onnxruntime - torch| allowed per output, float32 graphs. Both run float32
+# kernels; differences come from operation order and fused kernels (measured ~1e-6).
+PARITY_TOLERANCE = 1e-3
+FILES = {role: f"{role}.onnx" for role in ROLES}
+
+
+class ExportError(ValueError):
+    """The export cannot be done or did not meet its checks; nothing was written."""
+
+
+class StaticEncoderGraph(nn.Module):
+    def __init__(self, model: CivilModel, encoders: Encoders) -> None:
+        super().__init__()
+        self.encoders = encoders
+        self.register_buffer("marker_mean", model.marker_mean.clone())
+        self.register_buffer("marker_std", model.marker_std.clone())
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        s = self.encoders.static(image)
+        explicit = s[:, : self.encoders.marker_dim]
+        return (
+            explicit,
+            s[:, self.encoders.marker_dim :],
+            explicit * self.marker_std + self.marker_mean,
+        )
+
+
+class EgoEncoderGraph(nn.Module):
+    def __init__(self, encoders: Encoders) -> None:
+        super().__init__()
+        self.encoders = encoders
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.encoders.ego(image)
+
+
+class PolicyGraph(nn.Module):
+    def __init__(self, model: CivilModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> torch.Tensor:
+        return self.model.act(state, explicit, static, ego)
+
+
+@dataclass
+class ExportReport:
+    out: Path
+    parity_max_abs: dict[str, float] = field(default_factory=dict)
+    int8: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def specs(ck: Checkpoint) -> dict[str, tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]]:
+    cfg = ck.model.cfg
+    cams = ck.meta["cameras"]
+    t = cfg.window
+    s, e = cams["static"], cams["ego"]
+    return {
+        "static_encoder": (
+            (TensorSpec("image", (1, int(s["height"]), int(s["width"]), 3), "uint8"),),
+            (
+                TensorSpec("explicit", (1, cfg.marker_dim), "float32"),
+                TensorSpec("implicit", (1, cfg.static_implicit_dim), "float32"),
+                TensorSpec("markers", (1, cfg.marker_dim), "float32"),
+            ),
+        ),
+        "ego_encoder": (
+            (TensorSpec("image", (1, int(e["height"]), int(e["width"]), 3), "uint8"),),
+            (TensorSpec("ego", (1, cfg.ego_dim), "float32"),),
+        ),
+        "policy": (
+            (
+                TensorSpec("state", (1, t, cfg.state_dim), "float32"),
+                TensorSpec("explicit", (1, t, cfg.marker_dim), "float32"),
+                TensorSpec("static", (1, t, cfg.static_implicit_dim), "float32"),
+                TensorSpec("ego", (1, t, cfg.ego_dim), "float32"),
+            ),
+            (TensorSpec("action", (1, cfg.action_dim), "float32"),),
+        ),
+    }
+
+
+def common_meta(ck: Checkpoint, int8: bool) -> dict[str, Any]:
+    m, cfg = ck.model, ck.model.cfg
+    return {
+        "format_version": MODEL_FORMAT,
+        "civil_version": __version__,
+        "method": ck.config.method,
+        "preset": ck.config.preset,
+        "encoder": cfg.encoder,
+        "task": ck.meta["task"],
+        "source_checkpoint_sha256": ck.sha256,
+        "policy_rate_hz": float(ck.meta["frame_rate_hz"]),
+        "history": cfg.history,
+        "cameras": ck.meta["cameras"],
+        "encoder_input_size": {"static": list(cfg.static_size), "ego": list(cfg.ego_size)},
+        "marker_dim": cfg.marker_dim,
+        "marked": ck.meta.get("marked", []),
+        "relevant": ck.meta.get("relevant", []),
+        "normalisation": {
+            k: getattr(m, k).tolist()
+            for k in (
+                "state_mean",
+                "state_std",
+                "action_mean",
+                "action_std",
+                "marker_mean",
+                "marker_std",
+            )
+        },
+        "franka_limits": FRANKA.to_json(),
+        "state_names": [f"q{i}" for i in range(1, 8)] + ["gripper_width"],
+        "action_names": [f"dq{i}" for i in range(1, 8)] + ["gripper"],
+        "int8_encoders": int8,
+        "opset": OPSET,
+        "parity_tolerance": PARITY_TOLERANCE,
+    }
+
+
+def _graphs(ck: Checkpoint) -> dict[str, nn.Module]:
+    enc = ck.model.run_encoders()
+    graphs = {
+        "static_encoder": StaticEncoderGraph(ck.model, enc),
+        "ego_encoder": EgoEncoderGraph(enc),
+        "policy": PolicyGraph(ck.model),
+    }
+    for g in graphs.values():
+        g.eval()
+    return graphs
+
+
+def _example(spec: tuple[TensorSpec, ...], rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    out = []
+    for t in spec:
+        if t.dtype == "uint8":
+            out.append(rng.integers(0, 256, t.shape, dtype=np.uint8))
+        else:
+            out.append(rng.standard_normal(t.shape).astype(np.float32))
+    return tuple(out)
+
+
+def _torch_export(
+    module: nn.Module,
+    example: tuple[np.ndarray, ...],
+    ins: tuple[TensorSpec, ...],
+    outs: tuple[TensorSpec, ...],
+    path: Path,
+) -> None:
+    args = tuple(torch.from_numpy(a) for a in example)
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            input_names=[t.name for t in ins],
+            output_names=[t.name for t in outs],
+            opset_version=OPSET,
+            dynamo=False,
+            do_constant_folding=True,
+        )
+
+
+def _optimise_offline(path: Path) -> None:
+    """Apply onnxruntime's portable (basic) graph optimisations once, at export time."""
+    import onnxruntime as ort  # noqa: PLC0415
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    optimised = path.with_suffix(".opt.onnx")
+    opts.optimized_model_filepath = str(optimised)
+    opts.log_severity_level = 3
+    ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    optimised.replace(path)
+
+
+def _stamp(path: Path, role: str, common: dict[str, Any]) -> None:
+    import onnx  # noqa: PLC0415
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    for key, value in (("civil.role", role), ("civil.meta", canonical(common))):
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    model.producer_name = "civil-export"
+    model.producer_version = __version__
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+
+
+def _parity_inputs(
+    ck: Checkpoint, sp: dict, n: int, rng: np.random.Generator
+) -> dict[str, list[tuple[np.ndarray, ...]]]:
+    """Encoder inputs from the checkpoint's dataset when it is at hand, else random."""
+    static_frames: list[np.ndarray] = []
+    ego_frames: list[np.ndarray] = []
+    data = Path(str(ck.meta.get("dataset", "")))
+    if data.is_file():
+        try:
+            from civil.sim_robot.dataset import Dataset  # noqa: PLC0415
+
+            with Dataset(data) as ds:
+                for name in ds.names()[:n]:
+                    g = ds.group(name)
+                    t = int(g.attrs["num_samples"]) // 2
+                    static_frames.append(g["obs/static_image"][t : t + 1])
+                    ego_frames.append(g["obs/ego_image"][t : t + 1])
+        except Exception as exc:
+            log.info("parity on random inputs: %s", exc)
+            static_frames, ego_frames = [], []
+    while len(static_frames) < n:
+        static_frames.append(_example(sp["static_encoder"][0], rng)[0])
+        ego_frames.append(_example(sp["ego_encoder"][0], rng)[0])
+    return {
+        "static_encoder": [(f,) for f in static_frames],
+        "ego_encoder": [(f,) for f in ego_frames],
+        "policy": [_example(sp["policy"][0], rng) for _ in range(n)],
+    }
+
+
+def _ort(path: Path) -> Any:
+    import onnxruntime as ort  # noqa: PLC0415
+
+    opts = ort.SessionOptions()
+    opts.log_severity_level = 3
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+def _parity(
+    module: nn.Module, path: Path, ins: tuple[TensorSpec, ...], inputs: list[tuple[np.ndarray, ...]]
+) -> dict[str, float]:
+    sess = _ort(path)
+    names = [o.name for o in sess.get_outputs()]
+    worst = dict.fromkeys(names, 0.0)
+    for example in inputs:
+        got = sess.run(None, {t.name: a for t, a in zip(ins, example, strict=True)})
+        with torch.no_grad():
+            want = module(*(torch.from_numpy(a) for a in example))
+        want = want if isinstance(want, tuple) else (want,)
+        for name, g, w in zip(names, got, want, strict=True):
+            worst[name] = max(worst[name], float(np.max(np.abs(g - w.numpy()))))
+    return worst
+
+
+def _prepare_out(out: Path) -> None:
+    if out.exists():
+        if not out.is_dir():
+            raise ExportError(f"{out} exists and is not a directory")
+        content = {p.name for p in out.iterdir()}
+        ours = {META_FILE, *FILES.values()}
+        if content and not content <= ours:
+            raise ExportError(
+                f"{out} exists with other content ({sorted(content - ours)[:3]}); choose another --out"
+            )
+
+
+def export(
+    checkpoint: Path, out: Path, int8: bool = False, parity_examples: int = 4, seed: int = 0
+) -> ExportReport:
+    """Write the model directory ``out`` from ``checkpoint``; atomic: on any failure
+    nothing is left behind, and a previous export in ``out`` stays as it was."""
+    t0 = time.perf_counter()
+    checkpoint, out = Path(checkpoint), Path(out)
+    _prepare_out(out)
+    ck = load_checkpoint(checkpoint)
+    rng = np.random.default_rng(seed)
+    sp = specs(ck)
+    graphs = _graphs(ck)
+    report = ExportReport(out=out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        parity_inputs = _parity_inputs(ck, sp, parity_examples, rng)
+        for role, module in graphs.items():
+            ins, outs = sp[role]
+            path = tmp / FILES[role]
+            _torch_export(module, _example(ins, rng), ins, outs, path)
+            _optimise_offline(path)
+            worst = _parity(module, path, ins, parity_inputs[role])
+            for name, err in worst.items():
+                report.parity_max_abs[f"{role}.{name}"] = err
+                if not err <= PARITY_TOLERANCE:
+                    raise ExportError(
+                        f"parity check failed: {role} output {name} differs from torch by {err:.3g} (> {PARITY_TOLERANCE})"
+                    )
+        if int8:
+            report.int8 = _quantise(tmp, ck, sp, parity_inputs, graphs)
+        common = common_meta(ck, int8)
+        graphs_json = {}
+        for role in ROLES:
+            path = tmp / FILES[role]
+            _stamp(path, role, common)
+            ins, outs = sp[role]
+            graphs_json[role] = GraphSpec(FILES[role], sha256_file(path), ins, outs).to_json()
+        doc = {
+            "common": common,
+            "graphs": graphs_json,
+            "report": {
+                "parity_max_abs": report.parity_max_abs,
+                "int8": report.int8,
+                "source_checkpoint": str(checkpoint),
+            },
+        }
+        (tmp / META_FILE).write_text(json.dumps(doc, indent=1))
+        verify(tmp)  # the runtime's own check, before the directory appears
+        _swap_in(tmp, out)
+    except ModelDirError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(f"the exported directory failed its own check: {exc}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _swap_in(tmp: Path, out: Path) -> None:
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{time.time_ns()}")
+        out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(out)
+
+
+def _quantise(
+    tmp: Path, ck: Checkpoint, sp: dict, inputs: dict, graphs: dict[str, nn.Module]
+) -> dict[str, float]:
+    """Static QDQ int8 quantisation of both encoders, calibrated on the parity frames;
+    reports the action error against the float graphs and the encoder speed-up."""
+    from onnxruntime.quantization import (  # noqa: PLC0415
+        CalibrationDataReader,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process  # noqa: PLC0415
+
+    class Reader(CalibrationDataReader):
+        def __init__(self, name: str, batches: list[tuple[np.ndarray, ...]]) -> None:
+            self._it = iter([{name: b[0]} for b in batches])
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            return next(self._it, None)
+
+    float_sessions = {r: _ort(tmp / FILES[r]) for r in ("static_encoder", "ego_encoder")}
+    stats: dict[str, float] = {}
+    for role in ("static_encoder", "ego_encoder"):
+        path = tmp / FILES[role]
+        pre = path.with_suffix(".pre.onnx")
+        q = path.with_suffix(".int8.onnx")
+        with (
+            contextlib.redirect_stdout(io.StringIO()),
+            warnings.catch_warnings(),
+            _quiet_root_logger(),
+        ):
+            warnings.simplefilter("ignore")
+            quant_pre_process(str(path), str(pre))
+            quantize_static(
+                str(pre),
+                str(q),
+                Reader("image", inputs[role]),
+                quant_format=QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+            )
+        pre.unlink()
+        stats[f"{role}_float_ms"] = _latency(float_sessions[role], inputs[role][0])
+        stats[f"{role}_int8_ms"] = _latency(_ort(q), inputs[role][0])
+        q.replace(path)
+    # Action error of the whole pipeline: int8 encoders + policy against all-float.
+    int8_sessions = {r: _ort(tmp / FILES[r]) for r in ("static_encoder", "ego_encoder")}
+    policy = _ort(tmp / FILES["policy"])
+    t = ck.model.cfg.window
+    errors = []
+    for (s,), (e,) in zip(inputs["static_encoder"], inputs["ego_encoder"], strict=True):
+        acts = []
+        for sessions in (float_sessions, int8_sessions):
+            ex, im, _ = sessions["static_encoder"].run(None, {"image": s})
+            (eg,) = sessions["ego_encoder"].run(None, {"image": e})
+            state = np.tile(np.asarray(ck.model.state_mean, dtype=np.float32), (1, t, 1))
+            feeds = {
+                "state": state,
+                "explicit": np.repeat(ex[:, None], t, 1),
+                "static": np.repeat(im[:, None], t, 1),
+                "ego": np.repeat(eg[:, None], t, 1),
+            }
+            acts.append(policy.run(None, feeds)[0])
+        errors.append(float(np.max(np.abs(acts[0][:, :7] - acts[1][:, :7]))))
+    stats["action_max_abs_error_rad_s"] = max(errors)
+    stats["static_encoder_speedup"] = (
+        stats["static_encoder_float_ms"] / stats["static_encoder_int8_ms"]
+    )
+    stats["ego_encoder_speedup"] = stats["ego_encoder_float_ms"] / stats["ego_encoder_int8_ms"]
+    return stats
+
+
+@contextlib.contextmanager
+def _quiet_root_logger() -> Any:
+    """onnxruntime's quantiser logs harmless per-tensor warnings on the root logger."""
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        root.setLevel(level)
+
+
+def _latency(sess: Any, example: tuple[np.ndarray, ...], n: int = 30) -> float:
+    feeds = {i.name: a for i, a in zip(sess.get_inputs(), example, strict=True)}
+    sess.run(None, feeds)
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)

@@ -1,0 +1,194 @@
+"""The CIVIL networks: shapes for every method and encoder, masking, and what each loss learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, preset
+from civil.trainer.model import CivilModel, Policy, ResNet18
+from civil.trainer.train import explicit_loss, masked
+
+
+def _images(b: int, h: int, w: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, h, w, 3), generator=g, dtype=torch.uint8)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("encoder", ["small_cnn", "resnet18"])
+def test_shapes_for_every_method_and_encoder(method: str, encoder: str) -> None:
+    cfg = ModelConfig(encoder=encoder, static_size=(64, 64), ego_size=(48, 48), marker_dim=12)
+    model = CivilModel(cfg, with_causal=MethodSwitches.of(method).phase2).eval()
+    assert (model.causal is not None) == (method in ("civil", "implicit"))
+    static, ego = _images(3, 200, 200), _images(3, 84, 84)
+    ex, im, eg = model.run_encoders()(static, ego)
+    assert (
+        ex.shape == (3, 12)
+        and im.shape == (3, cfg.static_implicit_dim)
+        and eg.shape == (3, cfg.ego_dim)
+    )
+    t = cfg.window
+    state = torch.randn(2, t, 8)
+    action = model.act(
+        state,
+        torch.randn(2, t, 12),
+        torch.randn(2, t, cfg.static_implicit_dim),
+        torch.randn(2, t, cfg.ego_dim),
+    )
+    assert action.shape == (2, 8)
+
+
+def test_policy_is_block_causal_in_time() -> None:
+    cfg = ModelConfig()
+    policy = Policy(cfg).eval()
+    t = cfg.window
+    args = [torch.randn(1, t, d) for d in (8, cfg.marker_dim, cfg.static_implicit_dim, cfg.ego_dim)]
+    # The last step's action depends on every step of the window...
+    out = policy(*args)
+    changed = [a.clone() for a in args]
+    changed[0][:, 0] += 1.0
+    assert not torch.allclose(policy(*changed), out)
+    # ...and the mask lets step 0's tokens see only step 0.
+    steps = torch.arange(t).repeat_interleave(Policy.TOKENS)
+    allowed = torch.isfinite(policy.mask)
+    assert torch.equal(allowed, steps[None, :] <= steps[:, None])
+
+
+def test_paper_preset_is_the_papers_recipe() -> None:
+    cfg = preset("paper", "civil")
+    assert (
+        cfg.model.encoder == "resnet18"
+        and cfg.model.static_size == (200, 200)
+        and cfg.model.ego_size == (84, 84)
+    )
+    assert (cfg.lr, cfg.lr_halving_epochs, cfg.epochs, cfg.batch_windows, cfg.val_fraction) == (
+        1e-4,
+        100,
+        500,
+        128,
+        0.1,
+    )
+    assert cfg.model.token_dim == 128 and cfg.model.layers == 2 and cfg.model.history == 4
+
+
+def test_bad_configs_name_the_field() -> None:
+    with pytest.raises(ValueError, match=r"ModelConfig\.encoder"):
+        ModelConfig(encoder="vit")
+    with pytest.raises(ValueError, match="method"):
+        preset("fast", "dagger")
+    with pytest.raises(ValueError, match="token_dim"):
+        ModelConfig(token_dim=130, heads=4)
+
+
+def test_pixels_outside_the_boxes_cannot_change_phase1_features() -> None:
+    cfg = ModelConfig(static_size=(64, 64), ego_size=(48, 48))
+    model = CivilModel(cfg, with_causal=True).eval()
+    static, ego = _images(2, 200, 200), _images(2, 84, 84)
+    smask = torch.zeros(2, 200, 200, dtype=torch.uint8)
+    smask[:, 50:90, 60:100] = 1
+    emask = torch.zeros(2, 84, 84, dtype=torch.uint8)
+    emask[:, 10:30, 20:40] = 1
+    other_s = torch.where(smask.bool()[..., None], static, _images(2, 200, 200, seed=5))
+    other_e = torch.where(emask.bool()[..., None], ego, _images(2, 84, 84, seed=6))
+    with torch.no_grad():
+        a = model.encoders(masked(static, smask), masked(ego, emask))
+        b = model.encoders(masked(other_s, smask), masked(other_e, emask))
+        c = model.encoders(other_s, other_e)  # unmasked, as BC sees them
+        d = model.encoders(static, ego)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    assert not torch.allclose(c[1], d[1])
+
+
+def _square_images(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images with a red square at a random place; the 'marker' is its centre (px / 100)."""
+    imgs = np.full((n, 96, 96, 3), 90, np.uint8)
+    markers = np.zeros((n, 6), np.float32)
+    for i in range(n):
+        x, y = rng.integers(12, 84, size=2)
+        imgs[i, y - 6 : y + 6, x - 6 : x + 6] = (220, 30, 30)
+        markers[i, :2] = (x / 100.0, y / 100.0)
+    return torch.from_numpy(imgs), torch.from_numpy(markers)
+
+
+def test_explicit_features_regress_the_markers() -> None:
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = ModelConfig(static_size=(96, 96), ego_size=(48, 48))
+    model = CivilModel(cfg, with_causal=False)
+    train_x, train_b = _square_images(256, rng)
+    test_x, test_b = _square_images(64, rng)
+    model.marker_mean.copy_(train_b.mean(0))
+    model.marker_std.copy_(train_b.std(0).clamp_min(1e-3))
+    opt = torch.optim.Adam(model.encoders.static.parameters(), lr=2e-3)
+    ego = _images(64, 48, 48)
+    for _ in range(150):
+        idx = torch.from_numpy(rng.integers(0, 256, 64))
+        ex, _, _ = model.encoders(train_x[idx], ego)
+        loss = explicit_loss(model, ex, train_b[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        ex, _, _ = model.encoders(test_x, ego)
+    err = explicit_loss(model, ex, test_b).item()
+    # Normalised MSE on held-out images: from ~1 (predicting the mean) to a small fraction.
+    assert err < 0.1, err
+    # Unseen markers (NaN) are left out of the loss instead of poisoning it.
+    b = test_b.clone()
+    b[:32] = float("nan")
+    assert torch.isfinite(explicit_loss(model, ex, b))
+
+
+def test_causal_encoder_converges_to_the_masked_features() -> None:
+    torch.manual_seed(1)
+    rng = np.random.default_rng(1)
+    cfg = ModelConfig(static_size=(64, 64), ego_size=(48, 48))
+    model = CivilModel(cfg, with_causal=True)
+    x, _ = _square_images(128, rng)
+    # Clutter outside the box the mask keeps.
+    clutter = x.clone()
+    clutter[:, :20, :, :] = torch.from_numpy(rng.integers(0, 255, (128, 20, 96, 3), dtype=np.uint8))
+    mask = torch.ones(128, 96, 96, dtype=torch.uint8)
+    mask[:, :20] = 0
+    ego = _images(128, 48, 48)
+    model.encoders.eval()
+    with torch.no_grad():
+        target = model.encoders(masked(clutter, mask), ego)
+    model.causal.load_state_dict(model.encoders.state_dict())
+    opt = torch.optim.Adam(model.causal.parameters(), lr=1e-3)
+
+    def loss() -> torch.Tensor:
+        got = model.causal(clutter, ego)
+        return sum(torch.nn.functional.mse_loss(g, t) for g, t in zip(got, target, strict=True))
+
+    start = loss().item()
+    for _ in range(120):
+        value = loss()
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+    assert loss().item() < 0.1 * start
+
+
+def test_resnet18_takes_torchvision_names() -> None:
+    net = ResNet18(out_dim=10)
+    names = set(net.state_dict())
+    for expected in (
+        "conv1.weight",
+        "bn1.running_mean",
+        "layer1.0.conv1.weight",
+        "layer2.0.downsample.0.weight",
+        "layer4.1.bn2.bias",
+        "fc.weight",
+    ):
+        assert expected in names
+    donor = {
+        k: torch.randn_like(v) if v.dtype.is_floating_point else v
+        for k, v in ResNet18(out_dim=1000).state_dict().items()
+    }
+    assert net.load_torchvision(donor) == []
+    assert torch.equal(net.state_dict()["layer3.1.conv2.weight"], donor["layer3.1.conv2.weight"])

@@ -1,0 +1,189 @@
+"""Training on a small real dataset, the episode split, checkpoints, and DDP."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from civil.trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from civil.trainer.config import preset
+from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
+from civil.trainer.train import train
+
+
+def tiny(method: str, epochs: int = 4, phase2: int = 2):
+    cfg = preset(
+        "fast",
+        method,
+        epochs=epochs,
+        phase2_epochs=phase2,
+        batch_windows=64,
+        static_size=(64, 64),
+        ego_size=(48, 48),
+        seed=3,
+    )
+    return cfg
+
+
+def test_split_is_by_whole_episode() -> None:
+    train_eps, val_eps = split_episodes(20, 0.1, seed=0)
+    assert (
+        len(val_eps) == 2
+        and not set(train_eps) & set(val_eps)
+        and sorted(train_eps + val_eps) == list(range(20))
+    )
+    assert split_episodes(20, 0.1, seed=0) == (train_eps, val_eps)
+    assert split_episodes(3, 0.1, seed=0)[1]  # at least one validation episode
+
+
+def test_windows_and_normalisation_come_from_the_training_episodes(tiny_pick_dataset: Path) -> None:
+    frames = load_frames(tiny_pick_dataset)
+    assert len(frames.episodes) == 6 and len(frames.play) == 2
+    train_eps, val_eps = split_episodes(len(frames.episodes), 0.2, seed=0)
+    rows = windows(frames, val_eps, history=4)
+    spans = [range(s, s + t) for s, t in (frames.episodes[i] for i in val_eps)]
+    for row in rows:  # every window lies inside one validation episode
+        assert any(all(f in span for f in row) for span in spans)
+    norm = Normalisation.fit(frames, train_eps)
+    idx = np.concatenate([np.arange(s, s + t) for s, t in (frames.episodes[i] for i in train_eps)])
+    np.testing.assert_allclose(
+        norm.state_mean, frames.state[idx].numpy().mean(0), rtol=1e-5, atol=1e-6
+    )
+    assert np.isfinite(norm.marker_mean).all()
+
+
+@pytest.mark.parametrize("method", ["civil", "bc"])
+def test_short_training_lowers_the_losses(tiny_pick_dataset: Path, method: str) -> None:
+    result = train(tiny_pick_dataset, tiny(method, epochs=5, phase2=3))
+    h = result.history
+    p1 = [v for v, ph in zip(h["train_policy"], h["phase"], strict=True) if ph == 1]
+    assert p1[-1] < p1[0]
+    if method == "civil":
+        ex = [v for v, ph in zip(h["train_explicit"], h["phase"], strict=True) if ph == 1]
+        assert ex[-1] < ex[0]
+        causal = [v for v, ph in zip(h["train_causal"], h["phase"], strict=True) if ph == 2]
+        assert len(causal) == 3 and np.isfinite(causal).all()
+    else:
+        assert 2 not in h["phase"]
+    assert result.meta["frame_rate_hz"] == 10.0 and result.meta["marker_dim"] == 6
+    assert not set(result.train_episodes) & set(result.val_episodes)
+
+
+def test_training_is_deterministic_with_a_seed(tiny_pick_dataset: Path) -> None:
+    cfg = replace(tiny("bc", epochs=1), bf16=False)
+    a = train(tiny_pick_dataset, cfg).history["train_policy"]
+    b = train(tiny_pick_dataset, cfg).history["train_policy"]
+    assert a == b
+
+
+def test_checkpoint_round_trip_and_refusals(tiny_pick_dataset: Path, tmp_path: Path) -> None:
+    cfg = tiny("implicit", epochs=1, phase2=1)
+    result = train(tiny_pick_dataset, cfg)
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, result.model, cfg, result.meta, result.history)
+    ck = load_checkpoint(path)
+    assert ck.config == cfg and ck.meta["method"] == "implicit" and len(ck.sha256) == 64
+    static = torch.randint(0, 255, (2, 200, 200, 3), dtype=torch.uint8)
+    ego = torch.randint(0, 255, (2, 84, 84, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        for a, b in zip(
+            ck.model.run_encoders()(static, ego),
+            result.model.run_encoders()(static, ego),
+            strict=True,
+        ):
+            torch.testing.assert_close(a, b)
+    # A file that is not a checkpoint, a truncated one, and one that needs pickled code.
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="not a torch checkpoint"):
+        load_checkpoint(junk)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError):
+        load_checkpoint(cut)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "civil-checkpoint", "obj": Path("/")}, evil)
+    with pytest.raises(CheckpointError, match="pickled code"):
+        load_checkpoint(evil)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(CheckpointError, match="not a civil checkpoint"):
+        load_checkpoint(other)
+    with pytest.raises(CheckpointError, match="no such file"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_civil_train_cli_writes_checkpoint_and_curves(
+    tiny_pick_dataset: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "m" / "model.pt"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "civil.trainer",
+            str(tiny_pick_dataset),
+            "--method",
+            "explicit",
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
+    bad = subprocess.run(
+        [sys.executable, "-m", "civil.trainer", str(tmp_path / "nope.hdf5"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such dataset" in bad.stderr
+
+
+def test_ddp_with_two_gloo_processes(tiny_pick_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ddp.pt"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "0",
+            "-m",
+            "civil.trainer",
+            str(tiny_pick_dataset),
+            "--method",
+            "civil",
+            "--out",
+            str(out),
+            "--epochs",
+            "1",
+            "--phase2-epochs",
+            "1",
+            "--no-progress",
+            "--threads",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = load_checkpoint(out)
+    assert ck.meta["world_size"] == 2 and ck.config.method == "civil"
+    assert ck.model.causal is not None

@@ -1,0 +1,102 @@
+"""model.pt: a state_dict, the configs and the dataset's metadata as plain tensors and JSON.
+
+It loads with ``torch.load(weights_only=True)``: no pickled code is ever executed, and a
+file that would need it is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from civil.trainer.config import TrainConfig
+from civil.trainer.model import CivilModel
+
+CHECKPOINT_FORMAT = "civil-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A file that is not a civil checkpoint this version can load."""
+
+
+@dataclass
+class Checkpoint:
+    model: CivilModel
+    config: TrainConfig
+    meta: dict[str, Any]  # dataset metadata: frame rate, cameras, marker dim, method, ...
+    history: dict[str, list[float]]
+    sha256: str = ""
+
+
+def save_checkpoint(
+    path: Path,
+    model: CivilModel,
+    config: TrainConfig,
+    meta: dict[str, Any],
+    history: dict[str, list[float]],
+) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+        "config_json": json.dumps(config.to_dict()),
+        "meta_json": json.dumps(meta),
+        "history_json": json.dumps(history),
+    }
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_checkpoint(path: Path) -> Checkpoint:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such file")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise CheckpointError(
+            f"{path}: needs pickled code to load; refusing (not a civil checkpoint)"
+        ) from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise CheckpointError(
+            f"{path}: not a torch checkpoint ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+        ) from None
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a civil checkpoint")
+    if blob.get("format_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format {blob.get('format_version')!r}, this version reads {CHECKPOINT_VERSION}"
+        )
+    try:
+        config = TrainConfig.from_dict(json.loads(blob["config_json"]))
+        meta = json.loads(blob["meta_json"])
+        history = json.loads(blob.get("history_json", "{}"))
+        model = CivilModel(config.model, with_causal=config.switches.phase2)
+        model.load_state_dict(blob["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(
+            f"{path}: damaged civil checkpoint ({str(exc).splitlines()[0]})"
+        ) from None
+    model.eval()
+    return Checkpoint(
+        model=model, config=config, meta=meta, history=history, sha256=file_sha256(path)
+    )

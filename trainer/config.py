@@ -1,0 +1,184 @@
+"""Configs for the CIVIL model and its training, and the two presets.
+
+Every config is a frozen dataclass validated on construction; variants (BC, CIVIL, the
+ablations, fast and paper recipes) are values of these configs, never copied code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+METHODS = ("civil", "bc", "explicit", "implicit")
+ENCODERS = ("small_cnn", "resnet18")
+PRESETS = ("fast", "paper")
+
+
+def _positive(obj: object, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ValueError(
+                f"{type(obj).__name__}.{name} must be a positive number, got {value!r}"
+            )
+
+
+@dataclass(frozen=True)
+class MethodSwitches:
+    """What distinguishes BC, CIVIL and the ablations. One model serves them all."""
+
+    masked_phase1: bool  # phase-1 encoders see masked images y'
+    marker_loss: bool  # L_explicit on phi_explicit
+    phase2: bool  # train causal encoders on unmasked images
+
+    @classmethod
+    def of(cls, method: str) -> MethodSwitches:
+        table = {
+            "civil": cls(masked_phase1=True, marker_loss=True, phase2=True),
+            "bc": cls(masked_phase1=False, marker_loss=False, phase2=False),
+            "explicit": cls(masked_phase1=False, marker_loss=True, phase2=False),
+            "implicit": cls(masked_phase1=True, marker_loss=False, phase2=True),
+        }
+        if method not in table:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        return table[method]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network shapes. Image sizes are what the encoders see after resizing inside the model."""
+
+    encoder: str = "small_cnn"
+    static_size: tuple[int, int] = (96, 96)  # (H, W) the static encoder works at
+    ego_size: tuple[int, int] = (64, 64)
+    marker_dim: int = 6  # d_b = dimension of phi_explicit
+    static_implicit_dim: int = 32  # dimension of phi_implicit from the static camera
+    ego_dim: int = 32  # dimension of the ego camera's (implicit) features
+    state_dim: int = 8
+    action_dim: int = 8
+    token_dim: int = 128
+    heads: int = 4
+    layers: int = 2
+    history: int = 4  # k: the policy sees k+1 timesteps
+    action_hidden: int = 256
+    dropout: float = 0.1
+    cnn_channels: tuple[int, ...] = (32, 64, 64, 64)
+    keypoints: int = 32  # spatial-softmax keypoints of the small CNN
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"ModelConfig.encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        for name in ("static_size", "ego_size"):
+            size = getattr(self, name)
+            if len(size) != 2 or min(size) < 32:
+                raise ValueError(
+                    f"ModelConfig.{name} must be (H, W) of at least 32 px, got {size!r}"
+                )
+        _positive(self, "marker_dim", "static_implicit_dim", "ego_dim", "state_dim", "action_dim")
+        _positive(self, "token_dim", "heads", "layers", "action_hidden", "keypoints")
+        if self.token_dim % self.heads:
+            raise ValueError(
+                f"ModelConfig.token_dim ({self.token_dim}) must divide by heads ({self.heads})"
+            )
+        if self.history < 0:
+            raise ValueError(f"ModelConfig.history must be >= 0, got {self.history}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def window(self) -> int:
+        return self.history + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        d = dict(d)
+        for key in ("static_size", "ego_size", "cnn_channels"):
+            if key in d:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    method: str = "civil"
+    preset: str = "fast"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    epochs: int = 40  # phase 1
+    phase2_epochs: int = 20
+    batch_windows: int = 128  # windows (samples) per batch
+    chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
+    lr: float = 3e-4
+    lr_halving_epochs: int = 0  # halve the learning rate every this many epochs (0: never)
+    weight_decay: float = 1e-4
+    val_fraction: float = 0.1
+    seed: int = 0
+    bf16: bool = True  # bfloat16 autocast on the CPU, channels_last convolutions
+    shift_px: int = 4  # random-shift augmentation of the images (phase 1 and 2)
+    threads: int = 0  # torch threads (0: leave torch's default)
+
+    def __post_init__(self) -> None:
+        MethodSwitches.of(self.method)
+        if self.preset not in (*PRESETS, "custom"):
+            raise ValueError(f"TrainConfig.preset must be one of {PRESETS}, got {self.preset!r}")
+        _positive(self, "batch_windows", "chunk", "lr")
+        if self.epochs < 1 or self.phase2_epochs < 0:
+            raise ValueError(
+                f"TrainConfig.epochs must be >= 1 and phase2_epochs >= 0, got {self.epochs}, {self.phase2_epochs}"
+            )
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.shift_px < 0 or self.lr_halving_epochs < 0 or self.threads < 0:
+            raise ValueError("TrainConfig.shift_px, lr_halving_epochs and threads must be >= 0")
+
+    @property
+    def switches(self) -> MethodSwitches:
+        return MethodSwitches.of(self.method)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        d["model"] = ModelConfig.from_dict(d["model"])
+        return cls(**d)
+
+
+def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
+    """The ``fast`` (2-core CPU, minutes) or ``paper`` (the paper's recipe) configuration."""
+    if name == "fast":
+        cfg = TrainConfig(method=method, preset="fast")
+    elif name == "paper":
+        cfg = TrainConfig(
+            method=method,
+            preset="paper",
+            model=ModelConfig(
+                encoder="resnet18",
+                static_size=(200, 200),
+                ego_size=(84, 84),
+                static_implicit_dim=64,
+                ego_dim=64,
+            ),
+            epochs=500,
+            phase2_epochs=500,
+            batch_windows=128,
+            lr=1e-4,
+            lr_halving_epochs=100,
+            weight_decay=0.0,
+            val_fraction=0.1,
+            shift_px=0,
+        )
+    else:
+        raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")
+    model_overrides = {
+        k: overrides.pop(k) for k in list(overrides) if k in ModelConfig.__dataclass_fields__
+    }
+    if model_overrides:
+        cfg = replace(cfg, model=replace(cfg.model, **model_overrides))
+    return replace(cfg, **overrides) if overrides else cfg

@@ -1,0 +1,198 @@
+"""Training data in memory: frames, windows over them, the episode split, normalisation.
+
+Frames of all episodes are concatenated; a window is the k+1 frame indices ending at a
+step (the first frame repeats where an episode is shorter). Batches are made of chunks of
+consecutive windows, so that each frame is encoded once per batch and the windows are
+gathered from the encoded features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from civil.sim_robot.dataset import Dataset, DatasetError, DatasetMeta, expected_shapes
+
+MIN_STD = 1e-3
+
+
+@dataclass
+class Frames:
+    """Every frame of a dataset, demonstrations first, then play data."""
+
+    static: torch.Tensor  # (F, H, W, 3) uint8
+    ego: torch.Tensor  # (F, h, w, 3) uint8
+    static_mask: torch.Tensor  # (F, H, W) uint8
+    ego_mask: torch.Tensor  # (F, h, w) uint8
+    state: torch.Tensor  # (F, 8) float32
+    markers: torch.Tensor  # (F, d_b) float32, NaN where not seen
+    actions: torch.Tensor  # (F, 8) float32, NaN for play frames
+    episodes: list[tuple[int, int]]  # (first frame, length) of each demonstration
+    play: list[tuple[int, int]]  # the same for play episodes
+    meta: DatasetMeta
+    seen: list[bool]  # per demonstration: target region seen in training
+
+
+def load_frames(path: Path) -> Frames:
+    """Read a dataset into memory, refusing one whose shapes are not the format's."""
+    with Dataset(path) as ds:
+        shapes = expected_shapes(ds.meta)
+        cols: dict[str, list[np.ndarray]] = {
+            k: []
+            for k in (
+                "static_image",
+                "ego_image",
+                "static_mask",
+                "ego_mask",
+                "state",
+                "markers",
+                "actions",
+            )
+        }
+        spans: dict[bool, list[tuple[int, int]]] = {False: [], True: []}
+        seen: list[bool] = []
+        n = 0
+        for play in (False, True):
+            for name in ds.names(play):
+                g = ds.group(name, play)
+                obs = g["obs"]
+                t = int(obs["state"].shape[0])
+                for key in cols:
+                    if key == "actions":
+                        arr = (
+                            g["actions"][()]
+                            if not play
+                            else np.full((t, shapes["actions"][0]), np.nan, np.float32)
+                        )
+                    else:
+                        arr = obs[key][()]
+                    if arr.shape != (t, *shapes[key]):
+                        raise DatasetError(
+                            f"{path}: {name}/{key} has shape {arr.shape}, expected {(t, *shapes[key])}"
+                        )
+                    cols[key].append(arr)
+                spans[play].append((n, t))
+                if not play:
+                    seen.append(bool(g.attrs.get("seen", False)))
+                n += t
+        if not spans[False]:
+            raise DatasetError(f"{path}: holds no demonstrations")
+        cat = {k: torch.from_numpy(np.concatenate(v)) for k, v in cols.items()}
+        return Frames(
+            static=cat["static_image"],
+            ego=cat["ego_image"],
+            static_mask=cat["static_mask"],
+            ego_mask=cat["ego_mask"],
+            state=cat["state"].float(),
+            markers=cat["markers"].float(),
+            actions=cat["actions"].float(),
+            episodes=spans[False],
+            play=spans[True],
+            meta=ds.meta,
+            seen=seen,
+        )
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Demonstration indices for training and validation: whole episodes, never windows."""
+    order = np.random.default_rng(seed).permutation(n).tolist()
+    n_val = round(val_fraction * n)
+    if val_fraction > 0 and n >= 2:
+        n_val = max(1, n_val)
+    n_val = min(n_val, n - 1)
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    action_mean: np.ndarray
+    action_std: np.ndarray
+    marker_mean: np.ndarray
+    marker_std: np.ndarray
+
+    @classmethod
+    def fit(cls, frames: Frames, episodes: list[int]) -> Normalisation:
+        """Statistics over the training demonstrations only; markers ignore NaN."""
+        idx = np.concatenate(
+            [np.arange(s, s + t) for s, t in (frames.episodes[i] for i in episodes)]
+        )
+        state = frames.state[idx].numpy()
+        actions = frames.actions[idx].numpy()
+        markers = frames.markers[idx].numpy()
+        seen = ~np.isnan(markers).any(axis=1)
+        m = markers[seen] if seen.any() else np.zeros((1, markers.shape[1]), np.float32)
+        return cls(
+            state_mean=state.mean(0),
+            state_std=np.maximum(state.std(0), MIN_STD),
+            action_mean=actions.mean(0),
+            action_std=np.maximum(actions.std(0), MIN_STD),
+            marker_mean=m.mean(0),
+            marker_std=np.maximum(m.std(0), MIN_STD),
+        )
+
+
+def windows(frames: Frames, episodes: list[int], history: int) -> np.ndarray:
+    """(W, k+1) frame indices of every window ending in the given demonstrations."""
+    out = []
+    for i in episodes:
+        start, length = frames.episodes[i]
+        steps = np.arange(length)
+        rel = np.maximum(steps[:, None] + np.arange(-history, 1)[None, :], 0)
+        out.append(start + rel)
+    return np.concatenate(out) if out else np.zeros((0, history + 1), dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class Batch:
+    frames: np.ndarray  # (F_b,) global frame indices to encode, each once
+    windows: np.ndarray  # (B, k+1) positions into ``frames``
+    targets: np.ndarray  # (B,) global index of each window's last frame
+
+
+def make_batch(window_rows: np.ndarray) -> Batch:
+    unique, inverse = np.unique(window_rows, return_inverse=True)
+    return Batch(
+        frames=unique, windows=inverse.reshape(window_rows.shape), targets=window_rows[:, -1]
+    )
+
+
+def chunked_batches(
+    frames: Frames,
+    episodes: list[int],
+    history: int,
+    batch_windows: int,
+    chunk: int,
+    rng: np.random.Generator,
+) -> list[Batch]:
+    """One epoch: every window once, grouped into chunks of consecutive steps, chunks
+    shuffled and packed into batches of about ``batch_windows`` windows."""
+    chunks = []
+    for i in episodes:
+        rows = windows(frames, [i], history)
+        offset = int(rng.integers(chunk))
+        cuts = list(range(offset, len(rows), chunk))
+        pieces = np.split(rows, cuts) if cuts else [rows]
+        chunks.extend(p for p in pieces if len(p))
+    order = rng.permutation(len(chunks))
+    per = max(1, batch_windows // chunk)
+    out = []
+    for b in range(0, len(order), per):
+        out.append(make_batch(np.concatenate([chunks[j] for j in order[b : b + per]])))
+    return out
+
+
+def frame_batches(indices: np.ndarray, batch: int, rng: np.random.Generator) -> list[np.ndarray]:
+    order = rng.permutation(indices)
+    return [order[i : i + batch] for i in range(0, len(order), batch)]
+
+
+def episode_frames(spans: list[tuple[int, int]], which: list[int] | None = None) -> np.ndarray:
+    chosen = spans if which is None else [spans[i] for i in which]
+    if not chosen:
+        return np.zeros(0, dtype=np.int64)
+    return np.concatenate([np.arange(s, s + t) for s, t in chosen])

@@ -1,0 +1,314 @@
+"""The CIVIL networks, top to bottom: image encoders, the policy transformer, the model.
+
+Letters used in shape comments:
+    B  batch            T  timesteps in a window (k + 1)
+    N  tokens per step (4: state, explicit, static, ego)   D  token size (128)
+    C  channels         H, W  image height and width
+    d_b  marker dimension (= dim of phi_explicit)
+
+Images enter every encoder as uint8 (B, H, W, 3), the way cameras give them; scaling,
+resizing and layout happen inside, so that the exported graph takes camera pixels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from civil.trainer.config import ModelConfig
+
+# ---------------------------------------------------------------- image encoders
+
+
+def preprocess(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, h, w) in [-1, 1] at ``size`` = (h, w)."""
+    x = images.permute(0, 3, 1, 2).float() * (2.0 / 255.0) - 1.0
+    if tuple(x.shape[-2:]) != tuple(size):
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+class SpatialSoftmax(nn.Module):
+    """Expected image coordinates of each channel's softmax: (B, C, H, W) -> (B, 2C) in [-1, 1]."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=torch.float32)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=torch.float32)
+        p = torch.softmax(x.float().reshape(b, c, h * w), dim=-1).reshape(b, c, h, w)
+        ex = (p.sum(dim=2) * xs).sum(dim=-1)  # (B, C)
+        ey = (p.sum(dim=3) * ys).sum(dim=-1)
+        return torch.cat([ex, ey], dim=1)
+
+
+class SmallCNN(nn.Module):
+    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head."""
+
+    def __init__(self, channels: tuple[int, ...], keypoints: int, out_dim: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for i, c in enumerate(channels):
+            stride = 2 if i < len(channels) - 1 else 1
+            layers += [
+                nn.Conv2d(c_in, c, 5 if i == 0 else 3, stride, padding=2 if i == 0 else 1),
+                nn.GroupNorm(8, c),
+                nn.ReLU(inplace=True),
+            ]
+            c_in = c
+        self.body = nn.Sequential(*layers)
+        self.keypoints = nn.Conv2d(c_in, keypoints, 1)
+        self.softmax = SpatialSoftmax()
+        self.head = nn.Sequential(
+            nn.Linear(2 * keypoints, 256), nn.ReLU(inplace=True), nn.Linear(256, out_dim)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.softmax(self.keypoints(self.body(x))).float())
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(out)) + identity)
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 with torchvision's parameter names, so a torchvision state_dict loads
+    into it; ``fc`` maps the pooled 512 features to ``out_dim``."""
+
+    def __init__(self, out_dim: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        widths = (64, 128, 256, 512)
+        c_in = 64
+        for i, c in enumerate(widths):
+            stride = 1 if i == 0 else 2
+            setattr(
+                self,
+                f"layer{i + 1}",
+                nn.Sequential(BasicBlock(c_in, c, stride), BasicBlock(c, c, 1)),
+            )
+            c_in = c
+        self.avgpool = nn.AdaptiveAvgPool2d(1)
+        self.fc = nn.Linear(512, out_dim)
+        # torchvision's ImageNet normalisation, expressed for our [-1, 1] input.
+        self.register_buffer(
+            "mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1) * 2 - 1, persistent=False
+        )
+        self.register_buffer(
+            "std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1) * 2, persistent=False
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = (x - self.mean) / self.std
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.fc(torch.flatten(self.avgpool(x), 1).float())
+
+    def load_torchvision(self, state: dict[str, torch.Tensor]) -> list[str]:
+        """Load a torchvision ResNet-18 state_dict except its ImageNet ``fc``; returns the
+        names of tensors that were missing from ``state``."""
+        own = self.state_dict()
+        keep = {
+            k: v
+            for k, v in state.items()
+            if k in own and not k.startswith("fc.") and v.shape == own[k].shape
+        }
+        missing = sorted(
+            k
+            for k in own
+            if k not in keep and not k.startswith("fc.") and not k.endswith("num_batches_tracked")
+        )
+        own.update(keep)
+        self.load_state_dict(own)
+        return missing
+
+
+class ImageEncoder(nn.Module):
+    """uint8 camera image (B, H, W, 3) -> features (B, out_dim)."""
+
+    def __init__(self, cfg: ModelConfig, size: tuple[int, int], out_dim: int) -> None:
+        super().__init__()
+        self.size = tuple(size)
+        if cfg.encoder == "resnet18":
+            self.net: nn.Module = ResNet18(out_dim)
+        else:
+            self.net = SmallCNN(cfg.cnn_channels, cfg.keypoints, out_dim)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(preprocess(images, self.size)).float()
+
+
+# ---------------------------------------------------------------- policy transformer
+
+
+def sinusoidal(t: int, d: int) -> torch.Tensor:
+    """(T, D) sinusoidal encoding of timesteps 0..T-1."""
+    pos = torch.arange(t, dtype=torch.float32)[:, None]
+    div = torch.exp(torch.arange(0, d, 2, dtype=torch.float32) * (-math.log(10000.0) / d))
+    pe = torch.zeros(t, d)
+    pe[:, 0::2] = torch.sin(pos * div)
+    pe[:, 1::2] = torch.cos(pos * div)
+    return pe
+
+
+class Block(nn.Module):
+    """Pre-norm transformer encoder layer with an additive attention mask."""
+
+    def __init__(self, d: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.ln1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.ln2 = nn.LayerNorm(d)
+        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape  # (B, T*N, D)
+        q, k, v = self.qkv(self.ln1(x)).split(d, dim=2)
+        q, k, v = (z.reshape(b, n, self.heads, d // self.heads).transpose(1, 2) for z in (q, k, v))
+        att = (q @ k.transpose(-2, -1)) * (
+            1.0 / math.sqrt(d // self.heads)
+        ) + mask  # (B, h, TN, TN)
+        y = torch.softmax(att, dim=-1) @ v
+        y = y.transpose(1, 2).reshape(b, n, d)
+        x = x + self.drop(self.proj(y))
+        return x + self.drop(self.mlp(self.ln2(x)))
+
+
+class Policy(nn.Module):
+    """pi_theta and g_sigma: a window of states and features -> the action for its last step.
+
+    Inputs are normalised; the output is the normalised action (7 joint velocities, gripper).
+    """
+
+    TOKENS = 4  # state, explicit, static implicit, ego
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        d = cfg.token_dim
+        self.window = cfg.window
+        self.embed_state = nn.Linear(cfg.state_dim, d)
+        self.embed_explicit = nn.Linear(cfg.marker_dim, d)
+        self.embed_static = nn.Linear(cfg.static_implicit_dim, d)
+        self.embed_ego = nn.Linear(cfg.ego_dim, d)
+        self.token_type = nn.Parameter(torch.zeros(self.TOKENS, d))
+        self.register_buffer("time_code", sinusoidal(cfg.window, d), persistent=False)
+        steps = torch.arange(cfg.window).repeat_interleave(self.TOKENS)  # timestep of each token
+        blocked = steps[None, :] > steps[:, None]  # a token sees its own step and earlier ones
+        self.register_buffer(
+            "mask",
+            torch.zeros(len(steps), len(steps)).masked_fill(blocked, float("-inf")),
+            persistent=False,
+        )
+        self.blocks = nn.ModuleList(Block(d, cfg.heads, cfg.dropout) for _ in range(cfg.layers))
+        self.ln = nn.LayerNorm(d)
+        h = cfg.action_hidden
+        self.action = nn.Sequential(
+            nn.Linear(d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.action_dim)
+        )
+
+    def forward(
+        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> torch.Tensor:
+        b, t, _ = state.shape  # (B, T, *)
+        tokens = torch.stack(
+            [
+                self.embed_state(state),
+                self.embed_explicit(explicit),
+                self.embed_static(static),
+                self.embed_ego(ego),
+            ],
+            dim=2,
+        )  # (B, T, N, D)
+        tokens = tokens + self.token_type + self.time_code[:t, None, :]
+        x = tokens.reshape(b, t * self.TOKENS, -1)  # (B, T*N, D)
+        mask = self.mask[: t * self.TOKENS, : t * self.TOKENS]
+        for block in self.blocks:
+            x = block(x, mask)
+        last = self.ln(x[:, -self.TOKENS :, :]).mean(dim=1)  # the action token of step t: (B, D)
+        return self.action(last)
+
+
+# ---------------------------------------------------------------- the model
+
+
+class Encoders(nn.Module):
+    """One encoder per camera. The static one's output is [phi_explicit, phi_implicit]."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.marker_dim = cfg.marker_dim
+        self.static = ImageEncoder(cfg, cfg.static_size, cfg.marker_dim + cfg.static_implicit_dim)
+        self.ego = ImageEncoder(cfg, cfg.ego_size, cfg.ego_dim)
+
+    def forward(
+        self, static: torch.Tensor, ego: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """uint8 images -> (phi_explicit (B, d_b), phi_implicit (B, ds), phi_ego (B, de))."""
+        s = self.static(static)
+        return s[:, : self.marker_dim], s[:, self.marker_dim :], self.ego(ego)
+
+
+class CivilModel(nn.Module):
+    """f_psi (``encoders``), c_lambda (``causal``), and the policy, with the normalisation
+    statistics of states, actions and markers as buffers.
+
+    The marker network h is the identity (as in the paper): phi_explicit is compared with
+    the normalised marker readings directly.
+    """
+
+    def __init__(self, cfg: ModelConfig, with_causal: bool) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoders = Encoders(cfg)
+        self.causal = Encoders(cfg) if with_causal else None
+        self.policy = Policy(cfg)
+        for name, dim in (
+            ("state", cfg.state_dim),
+            ("action", cfg.action_dim),
+            ("marker", cfg.marker_dim),
+        ):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def run_encoders(self) -> Encoders:
+        """The encoders the robot runs: the causal ones where the method trains them."""
+        return self.causal if self.causal is not None else self.encoders
+
+    def normalise_state(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.state_mean) / self.state_std
+
+    def denormalise_action(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_std + self.action_mean
+
+    def act(
+        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> torch.Tensor:
+        """Raw state window (B, T, 8) and features -> raw action (B, 8): what gets exported."""
+        return self.denormalise_action(
+            self.policy(self.normalise_state(state), explicit, static, ego)
+        )

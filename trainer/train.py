@@ -1,0 +1,453 @@
+"""The two CIVIL training phases.
+
+Phase 1: the encoders f_psi see masked images y' (or unmasked ones, for BC and the
+explicit-only ablation) and train with the policy: L = L_policy + L_explicit, where
+L_explicit is the MSE between phi_explicit and the normalised marker readings on frames
+where the marker was seen.
+
+Phase 2: f_psi frozen; the causal encoders c_lambda learn from unmasked images to give
+the features f_psi gives on masked ones: L_causal = ||f_psi(y') - c_lambda(y)||^2 (plus
+L_explicit on their explicit part, as in the paper), over demonstrations and play data.
+The checkpoint kept is the one with the lowest validation action MSE, in phase 2 measured
+through the causal encoders (what the robot will run).
+
+Runs alone or under ``torchrun`` (DistributedDataParallel: gloo on CPUs, nccl on GPUs).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import logging
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+
+from civil.trainer.config import TrainConfig
+from civil.trainer.data import (
+    Batch,
+    Frames,
+    Normalisation,
+    chunked_batches,
+    episode_frames,
+    frame_batches,
+    load_frames,
+    make_batch,
+    split_episodes,
+    windows,
+)
+from civil.trainer.model import CivilModel, Encoders
+
+log = logging.getLogger(__name__)
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (diverged, wrong data for the method, ...)."""
+
+
+@dataclass
+class History:
+    epoch: list[int] = field(default_factory=list)
+    phase: list[int] = field(default_factory=list)
+    train_policy: list[float] = field(default_factory=list)
+    train_explicit: list[float] = field(default_factory=list)
+    train_causal: list[float] = field(default_factory=list)
+    val_action_mse: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+
+    def add(self, **row: float) -> None:
+        for k, v in row.items():
+            getattr(self, k).append(v)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        return {k: list(v) for k, v in self.__dict__.items()}
+
+
+# ---------------------------------------------------------------- image helpers
+
+
+def shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> torch.Tensor:
+    """Random-shift augmentation of uint8 (B, H, W, C) images by up to ``pad`` px."""
+    if pad == 0:
+        return images
+    b, h, w, _ = images.shape
+    x = F.pad(images.permute(0, 3, 1, 2).float(), (pad, pad, pad, pad), mode="replicate")
+    dx, dy = rng.integers(0, 2 * pad + 1, size=(2, b))
+    out = torch.stack([x[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)])
+    return out.permute(0, 2, 3, 1).to(torch.uint8)
+
+
+def masked(images: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """y': pixels outside the task-relevant boxes set to zero."""
+    return images * masks.unsqueeze(-1)
+
+
+def _images(frames: Frames, idx: np.ndarray, use_mask: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    t = torch.from_numpy(idx)
+    s, e = frames.static[t], frames.ego[t]
+    if use_mask:
+        s, e = masked(s, frames.static_mask[t]), masked(e, frames.ego_mask[t])
+    return s, e
+
+
+def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
+    return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
+
+
+# ---------------------------------------------------------------- losses as modules (for DDP)
+
+
+class Phase1(nn.Module):
+    """Encoders + policy; ``forward`` returns (L_policy, L_explicit)."""
+
+    def __init__(self, model: CivilModel, marker_loss: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.marker_loss = marker_loss
+
+    def forward(
+        self, static: torch.Tensor, ego: torch.Tensor, batch: Batch, frames: Frames
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        m = self.model
+        explicit, implicit, ego_f = m.encoders(static, ego)  # (F_b, *)
+        w = torch.from_numpy(batch.windows)
+        state = frames.state[torch.from_numpy(batch.frames)][w]  # (B, T, 8)
+        pred = m.policy(m.normalise_state(state), explicit[w], implicit[w], ego_f[w])
+        target = (frames.actions[torch.from_numpy(batch.targets)] - m.action_mean) / m.action_std
+        l_policy = F.mse_loss(pred.float(), target)
+        l_explicit = explicit_loss(m, explicit, frames.markers[torch.from_numpy(batch.frames)])
+        return l_policy, l_explicit if self.marker_loss else l_explicit.detach() * 0
+
+
+def explicit_loss(m: CivilModel, explicit: torch.Tensor, markers: torch.Tensor) -> torch.Tensor:
+    """MSE of phi_explicit against normalised markers, over frames where they were seen."""
+    seen = ~torch.isnan(markers).any(dim=1)
+    if not seen.any():
+        return explicit.sum() * 0.0
+    target = (markers[seen] - m.marker_mean) / m.marker_std
+    return F.mse_loss(explicit[seen].float(), target)
+
+
+class Phase2(nn.Module):
+    """Causal encoders; ``forward`` returns (L_causal, L_explicit)."""
+
+    def __init__(self, model: CivilModel, marker_loss: bool) -> None:
+        super().__init__()
+        assert model.causal is not None
+        self.causal: Encoders = model.causal
+        self.model = model
+        self.marker_loss = marker_loss
+
+    def forward(
+        self,
+        static: torch.Tensor,
+        ego: torch.Tensor,
+        target: tuple[torch.Tensor, ...],
+        markers: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        got = self.causal(static, ego)
+        l_causal = sum(F.mse_loss(g.float(), t) for g, t in zip(got, target, strict=True)) / 3
+        l_explicit = explicit_loss(self.model, got[0], markers)
+        return l_causal, l_explicit if self.marker_loss else l_explicit.detach() * 0
+
+
+# ---------------------------------------------------------------- the loop
+
+
+@dataclass
+class TrainResult:
+    model: CivilModel
+    history: dict[str, list[float]]
+    meta: dict[str, Any]
+    train_episodes: list[int]
+    val_episodes: list[int]
+    seconds: float
+
+
+def _dist() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _shard(items: list, rank: int, world: int) -> list:
+    """This rank's share, the same count on every rank (DDP steps in lockstep)."""
+    per = len(items) // world
+    return items[rank * per : (rank + 1) * per] if world > 1 else items
+
+
+def _wrap(module: nn.Module) -> nn.Module:
+    _, world = _dist()
+    if world == 1:
+        return module
+    return nn.parallel.DistributedDataParallel(module)
+
+
+def _mean_across_ranks(value: float) -> float:
+    _, world = _dist()
+    if world == 1:
+        return value
+    t = torch.tensor([value], dtype=torch.float64)
+    dist.all_reduce(t)
+    return float(t.item()) / world
+
+
+@torch.no_grad()
+def validate(
+    model: CivilModel,
+    frames: Frames,
+    episodes: list[int],
+    encoders: Encoders,
+    use_mask: bool,
+    bf16: bool,
+) -> float:
+    """Action MSE (normalised units) on whole validation episodes."""
+    if not episodes:
+        return float("nan")
+    model.eval()
+    rows = windows(frames, episodes, model.cfg.history)
+    total, count = 0.0, 0
+    for i in range(0, len(rows), 256):
+        batch = make_batch(rows[i : i + 256])
+        s, e = _images(frames, batch.frames, use_mask)
+        with _autocast(bf16):
+            ex, im, eg = encoders(s, e)
+        w = torch.from_numpy(batch.windows)
+        state = frames.state[torch.from_numpy(batch.frames)][w]
+        pred = model.policy(
+            model.normalise_state(state), ex.float()[w], im.float()[w], eg.float()[w]
+        )
+        target = (
+            frames.actions[torch.from_numpy(batch.targets)] - model.action_mean
+        ) / model.action_std
+        total += float(F.mse_loss(pred, target, reduction="sum"))
+        count += target.numel()
+    return total / count
+
+
+def train(
+    data_path: Path,
+    config: TrainConfig,
+    progress: Callable[[str, int, int, dict[str, float]], None] | None = None,
+    init_weights: dict[str, torch.Tensor] | None = None,
+) -> TrainResult:
+    """Train a model from a dataset; returns the best model by validation action MSE."""
+    t0 = time.perf_counter()
+    rank, world = _dist()
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng([config.seed, rank])
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    frames = load_frames(data_path)
+    meta = frames.meta
+    cfg = config.model
+    if cfg.marker_dim != meta.marker_dim:
+        from dataclasses import replace  # noqa: PLC0415
+
+        cfg = replace(cfg, marker_dim=meta.marker_dim)
+        config = replace(config, model=cfg)
+    sw = config.switches
+    train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
+    norm = Normalisation.fit(frames, train_eps)
+    model = CivilModel(cfg, with_causal=sw.phase2)
+    for name in ("state", "action", "marker"):
+        getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(norm, f"{name}_mean")))
+        getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(norm, f"{name}_std")))
+    if init_weights is not None:
+        if cfg.encoder != "resnet18":
+            raise TrainingError("--init-weights needs the resnet18 encoder (the paper preset)")
+        for enc in (model.encoders.static, model.encoders.ego):
+            missing = enc.net.load_torchvision(init_weights)
+            if missing:
+                raise TrainingError(
+                    f"--init-weights is not a torchvision ResNet-18 state_dict: missing {missing[:3]}"
+                )
+    if config.bf16:
+        model = model.to(memory_format=torch.channels_last)
+    history = History()
+
+    # ---------------- phase 1
+    phase1 = _wrap(Phase1(model, sw.marker_loss))
+    params = list(model.encoders.parameters()) + list(model.policy.parameters())
+    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    sched = _schedule(opt, config)
+    best = (float("inf"), copy.deepcopy(model.state_dict()))
+    for epoch in range(config.epochs):
+        model.train()
+        batches = _shard(
+            chunked_batches(
+                frames, train_eps, cfg.history, config.batch_windows, config.chunk, rng
+            ),
+            rank,
+            world,
+        )
+        sums = np.zeros(2)
+        for batch in batches:
+            s, e = _images(frames, batch.frames, sw.masked_phase1)
+            s, e = shift(s, config.shift_px, rng), shift(e, config.shift_px, rng)
+            with _autocast(config.bf16):
+                l_policy, l_explicit = phase1(s, e, batch, frames)
+            loss = l_policy + l_explicit
+            if not torch.isfinite(loss):
+                raise TrainingError(
+                    f"phase 1 loss is {loss.item()} at epoch {epoch}: training diverged"
+                )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            sums += (l_policy.item(), l_explicit.item())
+        sched.step()
+        sums = sums / max(1, len(batches))
+        val = (
+            _mean_across_ranks(
+                validate(model, frames, val_eps, model.encoders, sw.masked_phase1, config.bf16)
+            )
+            if val_eps
+            else float(sums[0])
+        )
+        history.add(
+            epoch=epoch,
+            phase=1,
+            train_policy=_mean_across_ranks(float(sums[0])),
+            train_explicit=_mean_across_ranks(float(sums[1])),
+            train_causal=float("nan"),
+            val_action_mse=val,
+            seconds=time.perf_counter() - t0,
+        )
+        if val < best[0]:
+            best = (val, copy.deepcopy(model.state_dict()))
+        if progress:
+            progress(
+                "phase 1",
+                epoch,
+                config.epochs,
+                {"policy": sums[0], "explicit": sums[1], "val": val},
+            )
+    model.load_state_dict(best[1])
+
+    # ---------------- phase 2
+    if sw.phase2 and config.phase2_epochs > 0:
+        assert model.causal is not None
+        model.causal.load_state_dict(model.encoders.state_dict())  # start from f_psi
+        for p in list(model.encoders.parameters()) + list(model.policy.parameters()):
+            p.requires_grad_(False)
+        phase2 = _wrap(Phase2(model, sw.marker_loss))
+        opt = torch.optim.AdamW(
+            model.causal.parameters(), lr=config.lr, weight_decay=config.weight_decay
+        )
+        sched = _schedule(opt, config)
+        pool = np.concatenate(
+            [episode_frames(frames.episodes, train_eps), episode_frames(frames.play)]
+        )
+        best = (float("inf"), copy.deepcopy(model.state_dict()))
+        for epoch in range(config.phase2_epochs):
+            model.train()
+            model.encoders.eval()
+            sums = np.zeros(2)
+            batches = _shard(frame_batches(pool, config.batch_windows, rng), rank, world)
+            for idx in batches:
+                s_raw, e_raw = _images(frames, idx, use_mask=False)
+                s_msk, e_msk = _images(frames, idx, use_mask=True)
+                # One shift for y and y', so that they stay pixel-aligned.
+                both = shift(
+                    torch.cat([s_raw, s_msk]),
+                    config.shift_px,
+                    np.random.default_rng(rng.integers(1 << 62)),
+                )
+                s_raw, s_msk = both[: len(idx)], both[len(idx) :]
+                both = shift(
+                    torch.cat([e_raw, e_msk]),
+                    config.shift_px,
+                    np.random.default_rng(rng.integers(1 << 62)),
+                )
+                e_raw, e_msk = both[: len(idx)], both[len(idx) :]
+                with torch.no_grad(), _autocast(config.bf16):
+                    target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
+                with _autocast(config.bf16):
+                    l_causal, l_explicit = phase2(
+                        s_raw, e_raw, target, frames.markers[torch.from_numpy(idx)]
+                    )
+                loss = l_causal + l_explicit
+                if not torch.isfinite(loss):
+                    raise TrainingError(
+                        f"phase 2 loss is {loss.item()} at epoch {epoch}: training diverged"
+                    )
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(model.causal.parameters(), 1.0)
+                opt.step()
+                sums += (l_causal.item(), l_explicit.item())
+            sched.step()
+            sums = sums / max(1, len(batches))
+            val = (
+                _mean_across_ranks(
+                    validate(model, frames, val_eps, model.causal, False, config.bf16)
+                )
+                if val_eps
+                else float(sums[0])
+            )
+            history.add(
+                epoch=config.epochs + epoch,
+                phase=2,
+                train_policy=float("nan"),
+                train_explicit=_mean_across_ranks(float(sums[1])),
+                train_causal=_mean_across_ranks(float(sums[0])),
+                val_action_mse=val,
+                seconds=time.perf_counter() - t0,
+            )
+            if val < best[0]:
+                best = (val, copy.deepcopy(model.state_dict()))
+            if progress:
+                progress(
+                    "phase 2",
+                    epoch,
+                    config.phase2_epochs,
+                    {"causal": sums[0], "explicit": sums[1], "val": val},
+                )
+        model.load_state_dict(best[1])
+    model.eval()
+    out_meta = {
+        "task": meta.task,
+        "frame_rate_hz": meta.frame_rate_hz,
+        "cameras": {k: v.__dict__ for k, v in meta.cameras.items()},
+        "camera_names": ["static", "ego"],
+        "marker_dim": meta.marker_dim,
+        "marked": list(meta.marked),
+        "relevant": list(meta.relevant),
+        "method": config.method,
+        "history": cfg.history,
+        "dataset": str(data_path),
+        "train_episodes": train_eps,
+        "val_episodes": val_eps,
+        "world_size": world,
+    }
+    return TrainResult(
+        model, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
+    )
+
+
+def _schedule(
+    opt: torch.optim.Optimizer, config: TrainConfig
+) -> torch.optim.lr_scheduler.LRScheduler:
+    if config.lr_halving_epochs:
+        return torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_halving_epochs, gamma=0.5)
+    return torch.optim.lr_scheduler.LambdaLR(opt, lambda _e: 1.0)
+
+
+def init_distributed() -> bool:
+    """Join the process group torchrun describes in the environment, if any."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return False
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend=backend)
+    return True
