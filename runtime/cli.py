@@ -1,13 +1,133 @@
-"""``civil-run``: run an exported policy on a robot (not available in this version yet)."""
+"""``civil-run``: run an exported policy on a robot, live in Rerun.
+
+    civil-run --robot sim [--model DIR] [--task pick] [--episodes N] [--seed S]
+              [--split train|test] [--scenarios FILE] [--rerun spawn|serve|save:PATH|off]
+              [--zenoh-config FILE] [--json] [--attach] [--camera static=0 --camera ego=2]
+
+``--robot sim`` starts a civil-sim driver and stops it at the end; ``--attach`` (or any
+other robot name) uses a driver that is already running. Exit status: 0 when the run
+finished, 1 after a safety stop (the arm was stopped first), 2 when it could not start.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
+import signal
 import sys
+import threading
+from pathlib import Path
+
+from civil.runtime.app import SHIPPED_MODEL, RunError, RunSettings, Summary, run
+from civil.runtime.cameras import CameraError, parse_camera
+from civil.runtime.telemetry import TelemetryError, TelemetrySettings
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=SHIPPED_MODEL,
+        help="exported model directory (default: the shipped pick model)",
+    )
+    p.add_argument(
+        "--robot",
+        default="sim",
+        help="'sim' starts a simulated Franka; another name attaches to that robot",
+    )
+    p.add_argument("--attach", action="store_true", help="use a driver that is already running")
+    p.add_argument("--task", help="task of the scenarios (default: the model's)")
+    p.add_argument("--seed", type=int, default=0, help="first scenario seed")
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--scenarios", type=Path, help="a scenario file instead of --split/--seed")
+    p.add_argument("--rerun", default="off", help="spawn | serve | save:PATH | off")
+    p.add_argument(
+        "--zenoh-endpoint",
+        help="where the driver listens (default: tcp/127.0.0.1:7447, or a free port for --robot sim)",
+    )
+    p.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 config file")
+    p.add_argument(
+        "--camera",
+        action="append",
+        default=[],
+        metavar="NAME=SOURCE",
+        help="an OpenCV device or video file for a camera",
+    )
+    p.add_argument("--threads", type=int, default=1, help="onnxruntime threads per model")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def settings_from(args: argparse.Namespace) -> RunSettings:
+    return RunSettings(
+        model=args.model,
+        robot=args.robot,
+        attach=args.attach,
+        task=args.task,
+        episodes=args.episodes,
+        seed=args.seed,
+        split=args.split,
+        scenarios=args.scenarios,
+        rerun=TelemetrySettings.parse(args.rerun),
+        zenoh_endpoint=args.zenoh_endpoint,
+        zenoh_config=args.zenoh_config,
+        cameras=tuple(parse_camera(c) for c in args.camera),
+        threads=args.threads,
+    )
+
+
+def run_command(prog: str, args: argparse.Namespace) -> tuple[int, Summary | None]:
+    """Run with signal handling; returns the exit status and the summary (None if it
+    could not start)."""
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        summary = run(settings_from(args), stop)
+    except (RunError, CameraError, TelemetryError, ValueError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 2, None
+    if summary.stopped_by is not None:
+        print(f"{prog}: arm stopped ({summary.stopped_by}): {summary.stop_detail}", file=sys.stderr)
+        return 1, summary
+    return 0, summary
+
+
+def print_summary(summary: Summary, as_json: bool) -> None:
+    s = summary.as_json()
+    if as_json:
+        print(json.dumps(s), flush=True)
+        return
+    rate = "-" if s["success_rate"] is None else f"{s['success_rate']:.2f}"
+    print(f"episodes {s['episodes']}, successes {s['successes']} (rate {rate}), steps {s['steps']}")
+    if s["policy_tick_ms_p50"] is not None:
+        print(
+            f"policy tick p50 {s['policy_tick_ms_p50']:.2f} ms, p99 {s['policy_tick_ms_p99']:.2f} ms; "
+            f"loop jitter p99 {s['loop_jitter_ms_p99']:.2f} ms; deadline misses {s['deadline_misses']}; "
+            f"telemetry dropped {s['telemetry_dropped']}; stopped by {s['stopped_by']}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("civil-run: not available in this version yet", file=sys.stderr)
-    return 2
+    p = argparse.ArgumentParser(
+        prog="civil-run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_run_arguments(p)
+    p.add_argument("--episodes", type=int, default=1)
+    args = p.parse_args(argv)
+    code, summary = run_command("civil-run", args)
+    if summary is not None:
+        print_summary(summary, args.json)
+    return code
 
 
 if __name__ == "__main__":

@@ -1,13 +1,137 @@
-"""``civil-eval``: measure an exported policy's success (not available in this version yet)."""
+"""``civil-eval``: success rate of an exported policy on scenarios, through the full runtime.
+
+    civil-eval --model DIR --task pick (--split test|train | --scenarios FILE) --episodes N
+               [--seed S] [--json] [--plot PATH]
+
+It runs exactly what ``civil-run`` runs (a real driver over Zenoh, the ONNX models, the
+controller) and reports the success rate overall and separately for target regions seen
+and unseen in training: a table, a PNG plot, and with ``--json`` one JSON line.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from civil.runtime.app import Summary
+from civil.runtime.cli import add_run_arguments, run_command
+
+
+def plot(summary: Summary, path: Path, title: str) -> None:
+    """A bar chart of success rates (drawn with OpenCV: the runtime carries no plotting library)."""
+    s = summary.as_json()
+    bars = [
+        ("all", s["success_rate"], s["episodes"]),
+        ("seen", s["seen_success_rate"], s["seen_episodes"]),
+        ("unseen", s["unseen_success_rate"], s["unseen_episodes"]),
+    ]
+    w, h, left, bottom, top = 480, 320, 50, 40, 40
+    img = np.full((h, w, 3), 255, np.uint8)
+    cv2.putText(img, title[:60], (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    y0, y1 = h - bottom, top
+    cv2.line(img, (left, y0), (w - 10, y0), (0, 0, 0), 1)
+    cv2.line(img, (left, y0), (left, y1), (0, 0, 0), 1)
+    for frac in (0.0, 0.5, 1.0):
+        y = int(y0 - frac * (y0 - y1))
+        cv2.putText(
+            img,
+            f"{frac:.1f}",
+            (10, y + 4),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    slot = (w - left - 20) // len(bars)
+    for i, (name, rate, n) in enumerate(bars):
+        x = left + 10 + i * slot
+        if rate is not None:
+            cv2.rectangle(
+                img, (x, int(y0 - rate * (y0 - y1))), (x + slot - 30, y0), (180, 120, 40), -1
+            )
+            cv2.putText(
+                img,
+                f"{rate:.2f}",
+                (x, int(y0 - rate * (y0 - y1)) - 6),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45,
+                (0, 0, 0),
+                1,
+                cv2.LINE_AA,
+            )
+        cv2.putText(
+            img,
+            f"{name} (n={n})",
+            (x, h - 15),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.45,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("civil-eval: not available in this version yet", file=sys.stderr)
-    return 2
+    p = argparse.ArgumentParser(
+        prog="civil-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_run_arguments(p)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument(
+        "--plot", type=Path, help="PNG to write (default: eval-<task>-<split>.png here)"
+    )
+    args = p.parse_args(argv)
+    code, summary = run_command("civil-eval", args)
+    if summary is None:
+        return code
+    s = summary.as_json()
+    source = (
+        str(args.scenarios)
+        if args.scenarios
+        else f"{args.split} split, seeds {args.seed}..{args.seed + args.episodes - 1}"
+    )
+    out = args.plot or Path(f"eval-{args.task or 'task'}-{args.split}.png")
+    plot(summary, out, f"{Path(args.model).name}: {source}")
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    k: s[k]
+                    for k in (
+                        "success_rate",
+                        "seen_success_rate",
+                        "unseen_success_rate",
+                        "episodes",
+                        "seen_episodes",
+                        "unseen_episodes",
+                        "successes",
+                        "stopped_by",
+                    )
+                }
+            ),
+            flush=True,
+        )
+    else:
+        print(f"{'region':<10}{'episodes':>10}{'successes':>11}{'rate':>8}")
+        for name, rate_key, n_key in (
+            ("seen", "seen_success_rate", "seen_episodes"),
+            ("unseen", "unseen_success_rate", "unseen_episodes"),
+            ("all", "success_rate", "episodes"),
+        ):
+            n = s[n_key]
+            rate = s[rate_key]
+            succ = round(rate * n) if rate is not None else 0
+            print(f"{name:<10}{n:>10}{succ:>11}{'-' if rate is None else f'{rate:.2f}':>8}")
+        print(f"plot: {out}")
+    return code
 
 
 if __name__ == "__main__":

@@ -67,13 +67,20 @@ FRANKA = JointLimits()
 
 
 def position_safe_velocity(
-    q: np.ndarray, dq: np.ndarray, dt: float, limits: JointLimits = FRANKA, margin: float = 0.0
+    q: np.ndarray,
+    dq: np.ndarray,
+    dt: float,
+    limits: JointLimits = FRANKA,
+    margin: float = 0.0,
+    decel_fraction: float = 1.0,
 ) -> np.ndarray:
     """Clamp joint velocities (rad/s) so that a joint at position q (rad) can still stop
     before its position limit under the acceleration limit, and does not cross it in the
     next step of dt seconds.
 
-    ``margin`` (rad) keeps the stop point that far inside the limit.
+    ``margin`` (rad) keeps the stop point that far inside the limit; ``decel_fraction``
+    plans the braking with that fraction of the acceleration limit, leaving a jerk-limited
+    follower room to track the braking curve.
     """
     lo = limits.q_min + margin
     hi = limits.q_max - margin
@@ -81,6 +88,7 @@ def position_safe_velocity(
     # Largest speed from which the joint stops within the remaining distance: v^2 = 2 a d.
     room_up = np.maximum(hi - q, 0.0)
     room_down = np.maximum(q - lo, 0.0)
-    v_up = np.minimum(np.sqrt(2.0 * limits.ddq_max * room_up), room_up / dt)
-    v_down = np.minimum(np.sqrt(2.0 * limits.ddq_max * room_down), room_down / dt)
+    a = decel_fraction * limits.ddq_max
+    v_up = np.minimum(np.sqrt(2.0 * a * room_up), room_up / dt)
+    v_down = np.minimum(np.sqrt(2.0 * a * room_down), room_down / dt)
     return np.clip(v, -v_down, v_up)

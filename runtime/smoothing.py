@@ -59,7 +59,9 @@ class VelocityTracker:
 
     def step(self, target: np.ndarray, q: np.ndarray) -> TrackerStep:
         """One cycle toward ``target`` (rad/s) for an arm at ``q`` (rad)."""
-        safe_target = position_safe_velocity(q, target, self.dt, self.limits, self.margin_rad)
+        # Brake toward the limits at half the acceleration limit, so that the jerk-limited
+        # profile can follow the braking curve and the hard clip below never has to act.
+        safe_target = position_safe_velocity(q, target, self.dt, self.limits, self.margin_rad, decel_fraction=0.5)
         self._inp.target_velocity = safe_target.tolist()
         result = self._otg.update(self._inp, self._out)
         if result not in (Result.Working, Result.Finished):

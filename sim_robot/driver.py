@@ -41,7 +41,13 @@ from civil.runtime.smoothing import VelocityTracker
 from civil.runtime.transport import Latest, ZenohSettings, open_listening_session
 from civil.sim_robot.renderer import CAMERAS, RenderProcess
 from civil.sim_robot.scene import Scene, SceneError, default_scene
-from civil.sim_robot.tasks import Scenario, ScenarioError, SuccessDetector, place_scenario
+from civil.sim_robot.tasks import (
+    Scenario,
+    ScenarioError,
+    SuccessDetector,
+    place_scenario,
+    sample_scenario,
+)
 from civil.sim_robot.world import (
     FINGER_JOINTS,
     HOME_Q,
@@ -384,9 +390,9 @@ class SimDriver:
                 seq=seq, ok=False, episode=self._episode, message="driver did not reset in 5 s"
             )
         else:
-            reply = ResetReply(
-                seq=seq, ok=True, episode=job.episode, message=f"loaded {scene.name!r}"
-            )
+            # A scenario's reply carries it, so the caller learns what was drawn (seen region, seed).
+            message = scenario.to_json() if scenario is not None else f"loaded {scene.name!r}"
+            reply = ResetReply(seq=seq, ok=True, episode=job.episode, message=message)
         query.reply(query.key_expr, reply.encode())
 
     # ------------------------------------------------------------ camera thread
@@ -434,13 +440,26 @@ class SimDriver:
 
 
 def _parse_reset(text: str) -> tuple[Scene, Scenario | None]:
-    """A reset request's document: empty (the default scene), a scene, or a task scenario."""
+    """A reset request's document: empty (the default scene), a scene, a task scenario, or
+    ``{"sample": {"task", "split", "seed"}}`` for the driver to draw a scenario itself."""
     if not text:
         return default_scene(), None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise SceneError(f"reset document is not valid JSON: {exc}") from None
+    if isinstance(doc, dict) and set(doc) == {"sample"}:
+        spec = doc["sample"]
+        if (
+            not isinstance(spec, dict)
+            or set(spec) != {"task", "split", "seed"}
+            or not isinstance(spec["seed"], int)
+        ):
+            raise ScenarioError(
+                'a sample request is {"sample": {"task": T, "split": S, "seed": N}}'
+            )
+        scenario = sample_scenario(spec["task"], spec["split"], spec["seed"])
+        return scenario.scene, scenario
     if isinstance(doc, dict) and "task" in doc:
         scenario = Scenario.from_dict(doc)
         return scenario.scene, scenario

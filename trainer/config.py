@@ -64,6 +64,7 @@ class ModelConfig:
     action_hidden: int = 256
     dropout: float = 0.1
     cnn_channels: tuple[int, ...] = (32, 64, 64, 64)
+    cnn_strides: tuple[int, ...] = (2, 1, 2, 1)  # keypoint maps at 1/4 of the input size
     keypoints: int = 32  # spatial-softmax keypoints of the small CNN
 
     def __post_init__(self) -> None:
@@ -81,6 +82,8 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.token_dim ({self.token_dim}) must divide by heads ({self.heads})"
             )
+        if len(self.cnn_strides) != len(self.cnn_channels) or any(s not in (1, 2) for s in self.cnn_strides):
+            raise ValueError(f"ModelConfig.cnn_strides must be 1 or 2 per layer of cnn_channels, got {self.cnn_strides}")
         if self.history < 0:
             raise ValueError(f"ModelConfig.history must be >= 0, got {self.history}")
         if not 0 <= self.dropout < 1:
@@ -96,7 +99,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         d = dict(d)
-        for key in ("static_size", "ego_size", "cnn_channels"):
+        for key in ("static_size", "ego_size", "cnn_channels", "cnn_strides"):
             if key in d:
                 d[key] = tuple(d[key])
         return cls(**d)
@@ -107,8 +110,8 @@ class TrainConfig:
     method: str = "civil"
     preset: str = "fast"
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: int = 40  # phase 1
-    phase2_epochs: int = 20
+    epochs: int = 30  # phase 1
+    phase2_epochs: int = 10
     batch_windows: int = 128  # windows (samples) per batch
     chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
     lr: float = 3e-4
@@ -117,7 +120,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     bf16: bool = True  # bfloat16 autocast on the CPU, channels_last convolutions
-    shift_px: int = 4  # random-shift augmentation of the images (phase 1 and 2)
+    shift_px: int = 2  # random-shift augmentation of the camera images, px (phase 1 and 2)
     threads: int = 0  # torch threads (0: leave torch's default)
 
     def __post_init__(self) -> None:

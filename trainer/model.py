@@ -47,12 +47,11 @@ class SpatialSoftmax(nn.Module):
 class SmallCNN(nn.Module):
     """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head."""
 
-    def __init__(self, channels: tuple[int, ...], keypoints: int, out_dim: int) -> None:
+    def __init__(self, channels: tuple[int, ...], strides: tuple[int, ...], keypoints: int, out_dim: int) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
-        for i, c in enumerate(channels):
-            stride = 2 if i < len(channels) - 1 else 1
+        for i, (c, stride) in enumerate(zip(channels, strides, strict=True)):
             layers += [
                 nn.Conv2d(c_in, c, 5 if i == 0 else 3, stride, padding=2 if i == 0 else 1),
                 nn.GroupNorm(8, c),
@@ -154,7 +153,7 @@ class ImageEncoder(nn.Module):
         if cfg.encoder == "resnet18":
             self.net: nn.Module = ResNet18(out_dim)
         else:
-            self.net = SmallCNN(cfg.cnn_channels, cfg.keypoints, out_dim)
+            self.net = SmallCNN(cfg.cnn_channels, cfg.cnn_strides, cfg.keypoints, out_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.net(preprocess(images, self.size)).float()

@@ -1,0 +1,186 @@
+"""The arm controller: a jerk-limited joint-velocity stream at the command rate.
+
+It runs on its own thread, separate from the policy: the policy sets a target a few times
+a second; the controller follows it with Ruckig at the command rate (default 250 Hz)
+under the Franka velocity, acceleration and jerk limits, slows joints that approach a
+position limit, and publishes every command with a time-to-live. ``stop`` brings the
+target to zero and waits until the stream is at rest, under the same limits.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits
+from civil.runtime.protocol import JointState, JointVelocityCommand, Keys
+from civil.runtime.smoothing import VelocityTracker
+from civil.runtime.transport import Latest
+
+log = logging.getLogger(__name__)
+
+GRIPPER_CLOSE_ABOVE = 0.6  # hysteresis on the policy's gripper output
+GRIPPER_OPEN_BELOW = 0.4
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = 250.0
+    ttl_s: float = 0.05  # a command is valid this long: about 12 command periods
+    limits: JointLimits = field(default_factory=lambda: FRANKA)
+    rest_velocity: float = 1e-4  # rad/s: at rest below this on every joint
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0:
+            raise ValueError(f"ControllerConfig.rate_hz must be positive, got {self.rate_hz}")
+        if not self.ttl_s > 1.0 / self.rate_hz:
+            raise ValueError(
+                f"ControllerConfig.ttl_s must exceed one command period, got {self.ttl_s}"
+            )
+
+
+class Gripper:
+    """Open/closed from a continuous command, with hysteresis."""
+
+    def __init__(self, closed: bool = False) -> None:
+        self.closed = closed
+
+    def update(self, command: float) -> bool:
+        if command > GRIPPER_CLOSE_ABOVE:
+            self.closed = True
+        elif command < GRIPPER_OPEN_BELOW:
+            self.closed = False
+        return self.closed
+
+
+@dataclass
+class ControllerStats:
+    commands: int = 0
+    late_cycles: int = 0
+    max_cycle_late_s: float = 0.0
+
+
+class ArmController:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        states: Latest[JointState],
+        config: ControllerConfig | None = None,
+        record: bool = False,
+    ) -> None:
+        self.config = config or ControllerConfig()
+        self._pub = session.declare_publisher(keys.command, express=True)
+        self._states = states
+        self._tracker = VelocityTracker(1.0 / self.config.rate_hz, self.config.limits)
+        self._lock = threading.Lock()
+        self._target = np.zeros(N_JOINTS)
+        self._gripper = Gripper()
+        self._seq = 0
+        self._running = threading.Event()
+        self._at_rest = threading.Event()
+        self._at_rest.set()
+        self._thread: threading.Thread | None = None
+        self.stats = ControllerStats()
+        self.record = record
+        self.log: list[tuple[float, np.ndarray]] = []  # (time, commanded velocity), when recording
+
+    # ------------------------------------------------------------ policy side
+
+    def set_target(self, dq: np.ndarray, gripper: float) -> None:
+        dq = np.asarray(dq, dtype=float)
+        if dq.shape != (N_JOINTS,) or not np.all(np.isfinite(dq)):
+            raise ValueError(f"joint-velocity target must be {N_JOINTS} finite numbers, got {dq}")
+        with self._lock:
+            self._target = np.clip(dq, -self.config.limits.dq_max, self.config.limits.dq_max)
+            self._gripper.update(float(gripper))
+            self._at_rest.clear()
+
+    @property
+    def target(self) -> np.ndarray:
+        with self._lock:
+            return self._target.copy()
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self._tracker.velocity.copy()
+
+    @property
+    def gripper_closed(self) -> bool:
+        return self._gripper.closed
+
+    def reset(self, gripper_closed: bool = False) -> None:
+        """Forget the target (at the start of an episode, after the driver reset)."""
+        with self._lock:
+            self._target = np.zeros(N_JOINTS)
+            self._gripper.closed = gripper_closed
+            self._tracker.reset(np.zeros(N_JOINTS))
+            self._at_rest.set()
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        self._running.set()
+        self._thread = threading.Thread(target=self._run, name="civil-controller", daemon=True)
+        self._thread.start()
+
+    def stop_motion(self, timeout: float = 2.0) -> bool:
+        """Ramp to zero velocity under the jerk limits; True once at rest."""
+        with self._lock:
+            self._target = np.zeros(N_JOINTS)
+            if np.all(np.abs(self._tracker.velocity) < self.config.rest_velocity):
+                self._at_rest.set()
+        return self._at_rest.wait(timeout)
+
+    def close(self) -> None:
+        """Stop the arm, then stop publishing (the driver's watchdog holds it at rest)."""
+        if self._thread is not None and self._thread.is_alive():
+            self.stop_motion()
+            self._running.clear()
+            self._thread.join(timeout=1.0)
+        self._pub.undeclare()
+
+    # ------------------------------------------------------------ controller thread
+
+    def _run(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        nxt = time.perf_counter()
+        while self._running.is_set():
+            state, _ = self._states.get()
+            with self._lock:
+                target = self._target.copy()
+                closed = self._gripper.closed
+                # With no joint state yet there is nothing to limit against: command rest.
+                v = (
+                    np.zeros(N_JOINTS)
+                    if state is None
+                    else self._tracker.step(target, state.q).velocity
+                )
+                if not np.any(target) and np.all(np.abs(v) < self.config.rest_velocity):
+                    self._at_rest.set()
+            self._seq += 1
+            cmd = JointVelocityCommand(
+                seq=self._seq,
+                time=time.time(),
+                ttl=self.config.ttl_s,
+                dq=v,
+                gripper=1.0 if closed else 0.0,
+            )
+            self._pub.put(cmd.encode())
+            self.stats.commands += 1
+            if self.record:
+                self.log.append((time.perf_counter(), v.copy()))
+            nxt += period
+            delay = nxt - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                self.stats.late_cycles += 1
+                self.stats.max_cycle_late_s = max(self.stats.max_cycle_late_s, -delay)
+                if delay < -0.1:
+                    nxt = time.perf_counter()

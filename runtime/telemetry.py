@@ -1,0 +1,262 @@
+"""Live traces to Rerun, never in the way of control.
+
+The control loop hands small records to :class:`Telemetry` (``put`` never blocks); a
+thread of its own turns them into Rerun calls. When the queue is full, records are dropped
+and counted: a stalled viewer or a slow network costs telemetry, not control.
+
+Modes: ``spawn`` opens a viewer on this computer, ``serve`` starts a gRPC server a laptop
+can connect to (``rerun rerun+http://ROBOT:9876/proxy``), ``save:PATH`` writes a .rrd file,
+``off`` does nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+import queue
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+TIMELINE = "time"  # seconds since the run started
+TICK = "tick"  # policy tick number
+QUEUE_SIZE = 256
+FRANKA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+
+
+class TelemetryError(ValueError):
+    """A --rerun value that cannot be used."""
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    mode: str = "off"  # spawn | serve | save | off
+    path: Path | None = None  # for save
+    grpc_port: int = 9876
+
+    @classmethod
+    def parse(cls, text: str) -> TelemetrySettings:
+        if text in ("spawn", "serve", "off"):
+            return cls(mode=text)
+        if text.startswith("save:") and len(text) > 5:
+            return cls(mode="save", path=Path(text[5:]))
+        raise TelemetryError(f"--rerun must be spawn, serve, save:PATH or off, got {text!r}")
+
+
+@dataclass
+class Tick:
+    """What one policy tick shows."""
+
+    time: float  # s since start
+    tick: int
+    q: np.ndarray  # (7,) rad
+    gripper_width: float  # m
+    target: np.ndarray  # (7,) rad/s, the policy's
+    commanded: np.ndarray  # (7,) rad/s, the smoothed stream's latest
+    gripper_command: float
+    markers_cam: np.ndarray  # (n, 3) predicted marker positions in the static camera frame, m
+    latency_ms: dict[str, float] = field(default_factory=dict)
+    deadline_missed: bool = False
+    static_image: np.ndarray | None = None  # only when a new frame arrived
+    ego_image: np.ndarray | None = None
+
+
+@dataclass
+class Event:
+    time: float
+    text: str
+    level: str = "INFO"
+    episode: int = -1
+    success: bool | None = None
+
+
+def franka_urdf() -> Path | None:
+    """The Panda's URDF and meshes from the pybullet_data package, found without importing
+    pybullet (the runtime never does)."""
+    spec = importlib.util.find_spec("pybullet_data")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    path = Path(next(iter(spec.submodule_search_locations))) / "franka_panda" / "panda.urdf"
+    return path if path.is_file() else None
+
+
+class Telemetry:
+    def __init__(
+        self,
+        settings: TelemetrySettings,
+        static_K: np.ndarray | None,
+        static_pose: np.ndarray | None,
+        application: str = "civil",
+    ) -> None:
+        self.settings = settings
+        self.dropped = 0
+        self.sent = 0
+        self._queue: queue.Queue[Tick | Event | None] = queue.Queue(maxsize=QUEUE_SIZE)
+        self._thread: threading.Thread | None = None
+        self._rr: Any = None
+        if settings.mode == "off":
+            return
+        import rerun as rr  # noqa: PLC0415
+
+        self._rr = rr
+        self._rec = rr.RecordingStream(application)
+        if settings.mode == "spawn":
+            self._rec.spawn()
+        elif settings.mode == "serve":
+            url = self._rec.serve_grpc(grpc_port=settings.grpc_port)
+            log.warning("Rerun: connect a viewer with `rerun %s`", url)
+        else:
+            assert settings.path is not None
+            settings.path.parent.mkdir(parents=True, exist_ok=True)
+            self._rec.save(str(settings.path))
+        self._send_blueprint()
+        self._log_static(static_K, static_pose)
+        self._thread = threading.Thread(target=self._run, name="civil-telemetry", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------ control side (never blocks)
+
+    def put(self, item: Tick | Event) -> None:
+        if self._rr is None:
+            return
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def close(self, timeout: float = 5.0) -> None:
+        if self._thread is None:
+            return
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=timeout)
+        self._thread.join(timeout)
+        self._rec.flush()
+        if self.settings.mode == "save":
+            self._rec.disconnect()
+
+    # ------------------------------------------------------------ telemetry thread
+
+    def _send_blueprint(self) -> None:
+        import rerun.blueprint as rrb  # noqa: PLC0415
+
+        bp = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(
+                    rrb.Spatial2DView(name="static camera", origin="world/static_camera/image"),
+                    rrb.Spatial2DView(name="hand camera", origin="cameras/ego"),
+                ),
+                rrb.Vertical(
+                    rrb.Spatial3DView(name="robot", origin="world"),
+                    rrb.TextLogView(name="events", origin="events"),
+                ),
+                rrb.Vertical(
+                    rrb.TimeSeriesView(name="joint positions (rad)", origin="robot/q"),
+                    rrb.TimeSeriesView(
+                        name="velocity: policy target vs smoothed (rad/s)", origin="robot/dq"
+                    ),
+                    rrb.TimeSeriesView(name="gripper", origin="robot/gripper"),
+                    rrb.TimeSeriesView(name="latency (ms)", origin="latency"),
+                ),
+                column_shares=[2, 2, 2],
+            ),
+            collapse_panels=True,
+        )
+        self._rec.send_blueprint(bp)
+
+    def _log_static(self, static_K: np.ndarray | None, static_pose: np.ndarray | None) -> None:
+        rr = self._rr
+        rec = self._rec
+        self._joints: dict[str, Any] = {}
+        urdf = franka_urdf()
+        if urdf is not None:
+            try:
+                rec.log_file_from_path(urdf, entity_path_prefix="world/robot", static=True)
+                tree = rr.urdf.UrdfTree.from_file_path(urdf)
+                self._joints = {
+                    j.name: j for j in tree.joints() if j.name in FRANKA_JOINTS + FINGER_JOINTS
+                }
+            except Exception as exc:
+                log.warning("Rerun: the Franka model could not be logged (%s)", exc)
+        if static_K is not None and static_pose is not None:
+            rec.log(
+                "world/static_camera",
+                rr.Transform3D(translation=static_pose[:3, 3], mat3x3=static_pose[:3, :3]),
+                static=True,
+            )
+            h, w = round(static_K[1, 2] * 2), round(static_K[0, 2] * 2)
+            rec.log(
+                "world/static_camera/image",
+                rr.Pinhole(
+                    image_from_camera=static_K, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF
+                ),
+                static=True,
+            )
+        for i in range(7):
+            rec.log(
+                f"robot/dq/target/j{i + 1}", rr.SeriesLines(names=f"target j{i + 1}"), static=True
+            )
+            rec.log(
+                f"robot/dq/smoothed/j{i + 1}",
+                rr.SeriesLines(names=f"smoothed j{i + 1}"),
+                static=True,
+            )
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            try:
+                if isinstance(item, Tick):
+                    self._log_tick(item)
+                else:
+                    self._log_event(item)
+                self.sent += 1
+            except Exception as exc:
+                log.warning("Rerun logging failed: %s", exc)
+
+    def _log_tick(self, t: Tick) -> None:
+        rr, rec = self._rr, self._rec
+        rec.set_time(TIMELINE, duration=t.time)
+        rec.set_time(TICK, sequence=t.tick)
+        if t.static_image is not None:
+            rec.log("world/static_camera/image", rr.Image(t.static_image))
+        if t.ego_image is not None:
+            rec.log("cameras/ego", rr.Image(t.ego_image))
+        if len(t.markers_cam):
+            # Points in the camera frame show on the image (through the pinhole) and in 3D.
+            rec.log(
+                "world/static_camera/image/markers",
+                rr.Points3D(t.markers_cam, radii=0.012, colors=[255, 0, 255]),
+            )
+        for i in range(7):
+            rec.log(f"robot/q/j{i + 1}", rr.Scalars(float(t.q[i])))
+            rec.log(f"robot/dq/target/j{i + 1}", rr.Scalars(float(t.target[i])))
+            rec.log(f"robot/dq/smoothed/j{i + 1}", rr.Scalars(float(t.commanded[i])))
+        rec.log("robot/gripper/width_m", rr.Scalars(float(t.gripper_width)))
+        rec.log("robot/gripper/command", rr.Scalars(float(t.gripper_command)))
+        for stage, ms in t.latency_ms.items():
+            rec.log(f"latency/{stage}", rr.Scalars(float(ms)))
+        rec.log("latency/deadline_miss", rr.Scalars(1.0 if t.deadline_missed else 0.0))
+        for i, name in enumerate(FRANKA_JOINTS):
+            joint = self._joints.get(name)
+            if joint is not None:
+                rec.log("world/robot/transforms", joint.compute_transform(float(t.q[i])))
+        for name in FINGER_JOINTS:
+            joint = self._joints.get(name)
+            if joint is not None:
+                rec.log("world/robot/transforms", joint.compute_transform(t.gripper_width / 2))
+
+    def _log_event(self, e: Event) -> None:
+        rr, rec = self._rr, self._rec
+        rec.set_time(TIMELINE, duration=e.time)
+        rec.log("events", rr.TextLog(e.text, level=e.level))
+        if e.success is not None:
+            rec.log("episode/success", rr.Scalars(1.0 if e.success else 0.0))

@@ -1,0 +1,233 @@
+"""civil-run end to end: the shipped model drives the simulator over Zenoh; every safety
+stop brings the arm to rest within the limits and says why."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from civil.runtime.app import SHIPPED_MODEL, RunSettings, run
+from civil.runtime.limits import FRANKA
+from civil.runtime.model_dir import META_FILE, ModelDirError, sha256_file, verify
+from civil.runtime.protocol import JointState
+from civil.runtime.telemetry import TelemetrySettings
+from civil.runtime.transport import Latest, open_client_session
+from tests.conftest import DriverProcess, start_driver
+
+
+def civil_run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "civil.runtime.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def last_json(out: str) -> dict:
+    return json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
+
+
+def test_shipped_model_is_valid_and_current() -> None:
+    meta, sessions = verify(SHIPPED_MODEL)
+    assert (
+        meta.task == "pick"
+        and meta.method == "civil"
+        and set(sessions) == {"static_encoder", "ego_encoder", "policy"}
+    )
+
+
+def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -> None:
+    rrd = tmp_path / "run.rrd"
+    r = civil_run(
+        "--robot", "sim", "--episodes", "1", "--seed", "3", "--json", "--rerun", f"save:{rrd}"
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = last_json(r.stdout)
+    for key in (
+        "episodes",
+        "successes",
+        "success_rate",
+        "steps",
+        "policy_tick_ms_p50",
+        "policy_tick_ms_p99",
+        "loop_jitter_ms_p99",
+        "deadline_misses",
+        "telemetry_dropped",
+        "stopped_by",
+    ):
+        assert key in s
+    assert s["episodes"] == 1 and s["steps"] > 5 and s["stopped_by"] is None
+    assert s["policy_tick_ms_p99"] < 100.0  # well inside the 100 ms policy period
+    # The recording is valid and holds what a person watching needs.
+    rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    verify_rrd = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert verify_rrd.returncode == 0, verify_rrd.stderr[-2000:]
+    printed = subprocess.run(
+        [rerun, "rrd", "print", "--verbose", str(rrd)], capture_output=True, text=True
+    ).stdout
+    for entity in (
+        "/world/static_camera/image",
+        "/cameras/ego",
+        "/world/static_camera/image/markers",
+        "/robot/q/j1",
+        "/robot/dq/target/j1",
+        "/robot/dq/smoothed/j1",
+        "/robot/gripper/width_m",
+        "/latency/encode",
+        "/latency/deadline_miss",
+        "/events",
+        "/world/robot",
+    ):
+        assert entity in printed, entity
+
+
+def _attach(driver: DriverProcess, model: Path, **kw) -> RunSettings:
+    return RunSettings(
+        model=model,
+        robot=driver.keys.robot,
+        attach=True,
+        zenoh_endpoint=driver.settings.endpoint,
+        **kw,
+    )
+
+
+def _watch(driver: DriverProcess) -> tuple[list[JointState], object]:
+    session = open_client_session(driver.settings)
+    got: list[JointState] = []
+    sub = Latest(session, driver.keys.state, JointState.decode, on_message=got.append)
+    return got, (session, sub)
+
+
+def _assert_stopped_within_limits(states: list[JointState]) -> None:
+    t = np.array([s.time for s in states])
+    v = np.array([s.dq for s in states])
+    assert np.all(np.abs(v[-5:]) < 1e-2), "the arm is not at rest"
+    acc = np.diff(v, axis=0) / np.maximum(np.diff(t), 1e-9)[:, None]
+    assert np.all(np.abs(v) <= FRANKA.dq_max * 1.05)
+    assert np.all(np.abs(acc) <= FRANKA.ddq_max * 1.25), np.abs(acc).max(axis=0)
+
+
+def test_killing_the_driver_stops_with_driver_lost() -> None:
+    d = start_driver(robot="killme")
+    threading.Timer(4.0, lambda: os.kill(d.proc.pid, signal.SIGKILL)).start()
+    summary = run(_attach(d, SHIPPED_MODEL, episodes=1))
+    assert summary.stopped_by in ("driver_lost", "stale_state"), summary.stop_detail
+    d.proc.wait()
+
+
+def test_a_video_file_camera_that_ends_stops_the_arm_within_limits(tmp_path: Path) -> None:
+    import cv2
+
+    video = tmp_path / "static.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240))
+    for i in range(25):  # 2.5 s of frames
+        frame = np.full((240, 320, 3), 60 + 4 * i, np.uint8)
+        cv2.rectangle(frame, (100 + i, 80), (140 + i, 120), (20, 20, 200), -1)
+        writer.write(frame)
+    writer.release()
+    d = start_driver(robot="camstop")
+    try:
+        states, _session_and_sub = _watch(d)
+        summary = run(_attach(d, SHIPPED_MODEL, episodes=1, cameras=(("static", str(video)),)))
+        time.sleep(0.5)
+        assert summary.stopped_by == "stale_camera", summary.stop_detail
+        assert summary.steps >= 10  # it did run on the file's frames first
+        _assert_stopped_within_limits(states)
+    finally:
+        d.stop()
+
+
+def _nan_model(tmp_path: Path) -> Path:
+    """The shipped model with its policy's output multiplied by NaN (and its hash updated)."""
+    import onnx
+    from onnx import helper
+
+    out = tmp_path / "nan-model"
+    shutil.copytree(SHIPPED_MODEL, out)
+    path = out / "policy.onnx"
+    m = onnx.load(str(path))
+    old = m.graph.output[0].name
+    m.graph.node.extend(
+        [
+            helper.make_node(
+                "Constant",
+                [],
+                ["nan_c"],
+                value=helper.make_tensor("nan_v", onnx.TensorProto.FLOAT, [], [float("nan")]),
+            ),
+            helper.make_node("Mul", [old + "_raw", "nan_c"], [old]),
+        ]
+    )
+    for node in m.graph.node:
+        node.output[:] = [
+            old + "_raw" if o == old and node.op_type != "Mul" else o for o in node.output
+        ]
+    onnx.save(m, str(path))
+    doc = json.loads((out / META_FILE).read_text())
+    doc["graphs"]["policy"]["sha256"] = sha256_file(path)
+    (out / META_FILE).write_text(json.dumps(doc))
+    return out
+
+
+def test_a_model_returning_nan_stops_the_arm_within_limits(tmp_path: Path) -> None:
+    model = _nan_model(tmp_path)
+    d = start_driver(robot="nanbot")
+    try:
+        states, _session_and_sub = _watch(d)
+        summary = run(_attach(d, model, episodes=1))
+        time.sleep(0.5)
+        assert summary.stopped_by == "model_nan", summary.stop_detail
+        _assert_stopped_within_limits(states)
+    finally:
+        d.stop()
+
+
+def test_sigterm_stops_the_arm_and_exits_nonzero() -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "civil.runtime.cli", "--robot", "sim", "--episodes", "3", "--json"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(12)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1, err[-2000:]
+    assert last_json(out)["stopped_by"] == "signal"
+    assert "arm stopped (signal)" in err
+
+
+def test_a_tampered_model_is_refused_before_anything_moves(tmp_path: Path) -> None:
+    model = tmp_path / "m"
+    shutil.copytree(SHIPPED_MODEL, model)
+    doc = json.loads((model / META_FILE).read_text())
+    doc["common"]["history"] = 2
+    (model / META_FILE).write_text(json.dumps(doc))
+    with pytest.raises(ModelDirError):
+        verify(model)
+    r = civil_run("--robot", "sim", "--model", str(model), timeout=60)
+    assert r.returncode == 2 and "model refused" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_bad_arguments_give_one_line(tmp_path: Path) -> None:
+    r = civil_run("--rerun", "bogus", timeout=60)
+    assert r.returncode == 2 and "--rerun must be" in r.stderr
+    r = civil_run("--camera", "static", timeout=60)
+    assert r.returncode == 2 and "--camera must look like" in r.stderr
+    r = civil_run("--camera", "static=/nonexistent.mp4", "--robot", "sim", timeout=60)
+    assert r.returncode == 2 and "cannot open" in r.stderr
+
+
+def test_telemetry_settings_parse() -> None:
+    assert TelemetrySettings.parse("save:/tmp/x.rrd").path == Path("/tmp/x.rrd")
