@@ -85,9 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_run_arguments(p)
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument(
-        "--plot", type=Path, help="PNG to write (default: eval-<task>-<split>.png here)"
-    )
+    p.add_argument("--plot", type=Path, help="PNG to write (default: eval-<task>-<split>.png here)")
     args = p.parse_args(argv)
     code, summary = run_command("civil-eval", args)
     if summary is None:

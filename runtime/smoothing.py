@@ -61,7 +61,9 @@ class VelocityTracker:
         """One cycle toward ``target`` (rad/s) for an arm at ``q`` (rad)."""
         # Brake toward the limits at half the acceleration limit, so that the jerk-limited
         # profile can follow the braking curve and the hard clip below never has to act.
-        safe_target = position_safe_velocity(q, target, self.dt, self.limits, self.margin_rad, decel_fraction=0.5)
+        safe_target = position_safe_velocity(
+            q, target, self.dt, self.limits, self.margin_rad, decel_fraction=0.5
+        )
         self._inp.target_velocity = safe_target.tolist()
         result = self._otg.update(self._inp, self._out)
         if result not in (Result.Working, Result.Finished):

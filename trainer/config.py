@@ -82,8 +82,12 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.token_dim ({self.token_dim}) must divide by heads ({self.heads})"
             )
-        if len(self.cnn_strides) != len(self.cnn_channels) or any(s not in (1, 2) for s in self.cnn_strides):
-            raise ValueError(f"ModelConfig.cnn_strides must be 1 or 2 per layer of cnn_channels, got {self.cnn_strides}")
+        if len(self.cnn_strides) != len(self.cnn_channels) or any(
+            s not in (1, 2) for s in self.cnn_strides
+        ):
+            raise ValueError(
+                f"ModelConfig.cnn_strides must be 1 or 2 per layer of cnn_channels, got {self.cnn_strides}"
+            )
         if self.history < 0:
             raise ValueError(f"ModelConfig.history must be >= 0, got {self.history}")
         if not 0 <= self.dropout < 1:

@@ -47,7 +47,9 @@ class SpatialSoftmax(nn.Module):
 class SmallCNN(nn.Module):
     """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head."""
 
-    def __init__(self, channels: tuple[int, ...], strides: tuple[int, ...], keypoints: int, out_dim: int) -> None:
+    def __init__(
+        self, channels: tuple[int, ...], strides: tuple[int, ...], keypoints: int, out_dim: int
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from civil.sim_robot.annotate import apply_mask, boxes, mask_from_boxes, marker_readings, visible
+from civil.sim_robot.annotate import apply_mask, boxes, marker_readings, mask_from_boxes, visible
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.expert import ScriptedExpert
 from civil.sim_robot.tasks import (
