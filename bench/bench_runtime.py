@@ -1,0 +1,214 @@
+"""The runtime under load: policy-tick latency per stage, loop jitter, deadline misses and
+resident memory over a long run at the default rates, for the shipped model and a
+paper-size (ResNet-18) model; and onnxruntime against torch eager for the same models.
+
+    python bench/bench_runtime.py [--minutes 10] [--json]
+
+Each model runs ``civil-run --robot sim`` (a real simulated driver over Zenoh, cameras at
+10 Hz, the policy at the model's 10 Hz, Ruckig at 250 Hz) for back-to-back episodes until
+the time is up; the runtime's peak resident memory comes from the OS (``ru_maxrss`` of the
+child). The engine comparison times one encoder+policy tick on the same inputs in
+onnxruntime and in torch eager mode, interleaved, in this process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from civil.export.onnx_export import _graphs, export, specs
+from civil.runtime.app import SHIPPED_MODEL
+from civil.runtime.policy import PolicyRunner
+from civil.trainer.checkpoint import load_checkpoint, save_checkpoint
+from civil.trainer.config import preset
+from civil.trainer.model import CivilModel
+
+K = [[180.0, 0, 100], [0, 180.0, 100], [0, 0, 1]]
+
+
+def preset_model(work: Path, name: str) -> tuple[Path, Path]:
+    """An untrained CIVIL model of a preset, exported like any other: latency and memory
+    do not depend on the weights."""
+    meta = json.loads((SHIPPED_MODEL / "civil_model.json").read_text())["common"]
+    cfg = preset(name, "civil")
+    model = CivilModel(cfg.model, with_causal=True).eval()
+    ckpt = work / f"{name}.pt"
+    ck_meta = {
+        "task": meta["task"],
+        "frame_rate_hz": meta["policy_rate_hz"],
+        "cameras": meta["cameras"],
+        "marker_dim": 6,
+        "marked": meta["marked"],
+        "relevant": meta["relevant"],
+        "method": "civil",
+        "history": cfg.model.history,
+    }
+    save_checkpoint(ckpt, model, cfg, ck_meta, {})
+    export(ckpt, work / name)
+    return ckpt, work / name
+
+
+def run_model(model: Path, seconds: float) -> dict[str, float]:
+    episodes = max(1, int(seconds / 20.0) + 1)
+    cmd = [
+        sys.executable,
+        "-m",
+        "civil.runtime.cli",
+        "--robot",
+        "sim",
+        "--model",
+        str(model),
+        "--episodes",
+        str(episodes),
+        "--json",
+    ]
+    t0 = time.perf_counter()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=seconds + 600)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    if not lines:
+        raise RuntimeError(f"civil-run failed: {proc.stderr[-2000:]}")
+    s = json.loads(lines[-1])
+    s["wall_s"] = wall
+    # ru_maxrss of children is the largest of any child so far (the driver counts too);
+    # measured per model in a fresh run, it is the larger of runtime and driver.
+    s["max_child_rss_mib"] = max(before, after) / 1024
+    return s
+
+
+def runtime_rss_mib(model: Path) -> float:
+    """Resident memory of a process that loaded the runtime and the model, nothing else."""
+    code = (
+        "import resource, sys\n"
+        "from civil.runtime.policy import PolicyRunner\n"
+        "import civil.runtime.app, civil.runtime.telemetry\n"
+        "import numpy as np\n"
+        f"p = PolicyRunner({str(model)!r})\n"
+        "m = p.meta\n"
+        "for _ in range(20):\n"
+        "    s = p.encode_static(np.zeros((200, 200, 3), np.uint8)); e = p.encode_ego(np.zeros((84, 84, 3), np.uint8))\n"
+        "    p.push(np.zeros(8, np.float32), s, e); p.act()\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    return float(out.strip().splitlines()[-1])
+
+
+def engines(model_dir: Path, ckpt: Path, runs: int = 60) -> dict[str, float]:
+    """One tick (static + ego encoders + policy, batch 1) in onnxruntime and torch eager."""
+    runner = PolicyRunner(model_dir)
+    static = np.random.default_rng(0).integers(0, 255, (200, 200, 3), dtype=np.uint8)
+    ego = np.random.default_rng(1).integers(0, 255, (84, 84, 3), dtype=np.uint8)
+
+    def ort_tick() -> None:
+        s = runner.encode_static(static)
+        e = runner.encode_ego(ego)
+        runner.push(np.zeros(8, np.float32), s, e)
+        runner.act()
+
+    out = {}
+    times = {"onnxruntime": [], "torch eager": []}
+    torch.set_num_threads(1)
+    ck = load_checkpoint(ckpt)
+    g = _graphs(ck)
+    pol_args = tuple(torch.zeros(spec.shape) for spec in specs(ck)["policy"][0])
+    s_in, e_in = torch.from_numpy(static)[None], torch.from_numpy(ego)[None]
+
+    def torch_tick() -> None:
+        with torch.inference_mode():
+            g["static_encoder"](s_in)
+            g["ego_encoder"](e_in)
+            g["policy"](*pol_args)
+
+    for _ in range(5):
+        for _ in range(runs // 5):
+            t0 = time.perf_counter()
+            ort_tick()
+            times["onnxruntime"].append((time.perf_counter() - t0) * 1e3)
+            t0 = time.perf_counter()
+            torch_tick()
+            times["torch eager"].append((time.perf_counter() - t0) * 1e3)
+    for k, v in times.items():
+        if v:
+            out[f"{k}_tick_ms_p50"] = float(np.median(v))
+            out[f"{k}_tick_ms_p99"] = float(np.percentile(v, 99))
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        fast_ckpt, fast_dir = preset_model(Path(tmp), "fast")
+        paper_ckpt, paper_dir = preset_model(Path(tmp), "paper")
+        # The long run uses the shipped (trained) model; the engine comparison the same
+        # architecture untrained, for which both engines have the weights.
+        for name, model, ckpt, engine_dir in (
+            ("shipped (small CNN)", SHIPPED_MODEL, fast_ckpt, fast_dir),
+            ("paper size (ResNet-18)", paper_dir, paper_ckpt, paper_dir),
+        ):
+            r = run_model(model, args.minutes * 60)
+            r["runtime_rss_mib"] = runtime_rss_mib(model)
+            r.update(engines(engine_dir, ckpt))
+            results[name] = r
+    keys = [
+        "episodes",
+        "steps",
+        "wall_s",
+        "policy_tick_ms_p50",
+        "policy_tick_ms_p99",
+        "encode_ms_p50",
+        "encode_ms_p99",
+        "policy_ms_p50",
+        "policy_ms_p99",
+        "publish_ms_p50",
+        "publish_ms_p99",
+        "frame_age_ms_p50",
+        "frame_age_ms_p99",
+        "loop_jitter_ms_p99",
+        "deadline_misses",
+        "telemetry_dropped",
+        "runtime_rss_mib",
+        "onnxruntime_tick_ms_p50",
+        "onnxruntime_tick_ms_p99",
+        "torch eager_tick_ms_p50",
+        "torch eager_tick_ms_p99",
+    ]
+    names = list(results)
+    print(f"{'metric':<28}" + "".join(f"{n:>26}" for n in names))
+    for k in keys:
+        row = ""
+        for n in names:
+            v = results[n].get(k)
+            row += (
+                f"{'-':>26}"
+                if v is None
+                else f"{v:>26.2f}"
+                if isinstance(v, float)
+                else f"{v!s:>26}"
+            )
+        print(f"{k:<28}{row}")
+    if args.json:
+        print(json.dumps({"minutes": args.minutes, "results": results}))
+
+
+if __name__ == "__main__":
+    main()
