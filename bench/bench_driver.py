@@ -18,7 +18,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,13 +26,7 @@ import time
 import numpy as np
 
 from civil.runtime.protocol import JointState, JointVelocityCommand, Keys
-from civil.runtime.transport import Latest, ZenohSettings, open_client_session
-
-
-def _endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+from civil.runtime.transport import Latest, ZenohSettings, free_endpoint, open_client_session
 
 
 def sleep_loop_floor(seconds: float, hz: float = 240.0) -> dict[str, float]:
@@ -57,7 +50,7 @@ def sleep_loop_floor(seconds: float, hz: float = 240.0) -> dict[str, float]:
 
 
 def run_driver(seconds: float, cameras: bool, command_hz: float = 250.0) -> dict[str, float]:
-    endpoint = _endpoint()
+    endpoint = free_endpoint()
     keys = Keys("bench")
     cmd = [sys.executable, "-m", "civil.sim_robot.cli", "--robot", keys.robot]
     cmd += ["--zenoh-endpoint", endpoint, "--json"]

@@ -7,7 +7,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -39,6 +38,7 @@ from civil.runtime.transport import (
     Latest,
     TransportError,
     ZenohSettings,
+    free_endpoint,
     open_client_session,
 )
 
@@ -112,12 +112,6 @@ class Summary:
             out[f"{stage}_ms_p50"] = pct(values, 50)
             out[f"{stage}_ms_p99"] = pct(values, 99)
         return out
-
-
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 class SimDriverProcess:
@@ -217,7 +211,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
     robot = "franka" if settings.robot == "sim" else settings.robot
     keys = Keys(robot)
     endpoint = settings.zenoh_endpoint or (
-        DEFAULT_ENDPOINT if settings.attach or settings.robot != "sim" else _free_endpoint()
+        DEFAULT_ENDPOINT if settings.attach or settings.robot != "sim" else free_endpoint()
     )
     if settings.robot == "sim" and not settings.attach:
         driver = SimDriverProcess(robot, endpoint, settings.zenoh_config)

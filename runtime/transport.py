@@ -100,6 +100,15 @@ def open_client_session(settings: ZenohSettings) -> zenoh.Session:
         time.sleep(0.1)
 
 
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    """A TCP endpoint on a port that is free right now (for a driver we start ourselves)."""
+    import socket  # noqa: PLC0415
+
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     line = text[0] if text else type(exc).__name__

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,14 +14,7 @@ from pathlib import Path
 import pytest
 
 from civil.runtime.protocol import JointState, Keys, ResetReply, ResetRequest
-from civil.runtime.transport import Latest, ZenohSettings, open_client_session
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    return f"tcp/127.0.0.1:{port}"
+from civil.runtime.transport import Latest, ZenohSettings, free_endpoint, open_client_session
 
 
 @dataclass

@@ -6,7 +6,6 @@ file that would need it is refused.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 import zipfile
@@ -16,6 +15,7 @@ from typing import Any
 
 import torch
 
+from civil.runtime.model_dir import sha256_file
 from civil.trainer.config import TrainConfig
 from civil.trainer.model import CivilModel
 
@@ -58,14 +58,6 @@ def save_checkpoint(
     tmp.replace(path)
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def load_checkpoint(path: Path) -> Checkpoint:
     path = Path(path)
     if not path.is_file():
@@ -98,5 +90,5 @@ def load_checkpoint(path: Path) -> Checkpoint:
         ) from None
     model.eval()
     return Checkpoint(
-        model=model, config=config, meta=meta, history=history, sha256=file_sha256(path)
+        model=model, config=config, meta=meta, history=history, sha256=sha256_file(path)
     )

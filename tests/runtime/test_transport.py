@@ -14,10 +14,10 @@ from civil.runtime.transport import (
     Latest,
     TransportError,
     ZenohSettings,
+    free_endpoint,
     open_client_session,
     open_listening_session,
 )
-from tests.conftest import free_endpoint
 
 
 def _listening_ports(pid_port: int) -> list[str]:
