@@ -114,12 +114,12 @@ class TrainConfig:
     method: str = "civil"
     preset: str = "fast"
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: int = 30  # phase 1
+    epochs: int = 60  # phase 1
     phase2_epochs: int = 10
     batch_windows: int = 128  # windows (samples) per batch
     chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
-    lr: float = 3e-4
-    lr_halving_epochs: int = 0  # halve the learning rate every this many epochs (0: never)
+    lr: float = 1e-3
+    lr_halving_epochs: int = 20  # halve the learning rate every this many epochs (0: never)
     weight_decay: float = 1e-4
     val_fraction: float = 0.1
     seed: int = 0
