@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Synchronization
 
 from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits, position_safe_velocity
 
@@ -39,6 +39,9 @@ class VelocityTracker:
         self._inp = InputParameter(N_JOINTS)
         self._out = OutputParameter(N_JOINTS)
         self._inp.control_interface = ControlInterface.Velocity
+        # Each joint on its own: time-synchronising them would make one joint's braking
+        # wait for another's, and overshoot the braking curve near a position limit.
+        self._inp.synchronization = Synchronization.No
         self._inp.max_velocity = limits.dq_max.tolist()
         self._inp.max_acceleration = limits.ddq_max.tolist()
         self._inp.max_jerk = limits.dddq_max.tolist()

@@ -62,16 +62,15 @@ def load_checkpoint(path: Path) -> Checkpoint:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such file")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a torch checkpoint (not a zip archive)")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        raise CheckpointError(
-            f"{path}: needs pickled code to load; refusing (not a civil checkpoint)"
-        ) from None
+        raise CheckpointError(f"{path}: needs pickled code to load; refusing (not a civil checkpoint)") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise CheckpointError(
-            f"{path}: not a torch checkpoint ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
-        ) from None
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointError(f"{path}: not a torch checkpoint ({first})") from None
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a civil checkpoint")
     if blob.get("format_version") != CHECKPOINT_VERSION:

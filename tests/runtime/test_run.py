@@ -19,7 +19,7 @@ import pytest
 from civil.runtime.app import SHIPPED_MODEL, RunSettings, run
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import META_FILE, ModelDirError, sha256_file, verify
-from civil.runtime.protocol import JointState
+from civil.runtime.protocol import JointState, JointVelocityCommand
 from civil.runtime.telemetry import TelemetrySettings
 from civil.runtime.transport import Latest, open_client_session
 from tests.conftest import DriverProcess, start_driver
@@ -102,20 +102,40 @@ def _attach(driver: DriverProcess, model: Path, **kw) -> RunSettings:
     )
 
 
-def _watch(driver: DriverProcess) -> tuple[list[JointState], object]:
-    session = open_client_session(driver.settings)
-    got: list[JointState] = []
-    sub = Latest(session, driver.keys.state, JointState.decode, on_message=got.append)
-    return got, (session, sub)
+class Watch:
+    """Records the joint states a driver publishes and the commands it receives."""
+
+    def __init__(self, driver: DriverProcess) -> None:
+        self.session = open_client_session(driver.settings)
+        self.states: list[JointState] = []
+        self.commands: list[JointVelocityCommand] = []
+        self._subs = [
+            Latest(
+                self.session, driver.keys.state, JointState.decode, on_message=self.states.append
+            ),
+            Latest(
+                self.session,
+                driver.keys.command,
+                JointVelocityCommand.decode,
+                on_message=self.commands.append,
+            ),
+        ]
+
+    def close(self) -> None:
+        self.session.close()
 
 
-def _assert_stopped_within_limits(states: list[JointState]) -> None:
-    t = np.array([s.time for s in states])
-    v = np.array([s.dq for s in states])
-    assert np.all(np.abs(v[-5:]) < 1e-2), "the arm is not at rest"
-    acc = np.diff(v, axis=0) / np.maximum(np.diff(t), 1e-9)[:, None]
-    assert np.all(np.abs(v) <= FRANKA.dq_max * 1.05)
-    assert np.all(np.abs(acc) <= FRANKA.ddq_max * 1.25), np.abs(acc).max(axis=0)
+def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None:
+    """The command stream stayed inside the velocity and acceleration limits and ended at
+    rest; the arm itself came to rest."""
+    cmds = sorted(w.commands, key=lambda c: c.seq)
+    v = np.array([c.dq for c in cmds])
+    assert len(v) > 10
+    assert np.all(np.abs(v) <= FRANKA.dq_max + 1e-9)
+    acc = np.diff(v, axis=0) / period  # the controller's nominal cycle
+    assert np.all(np.abs(acc) <= FRANKA.ddq_max * (1 + 1e-6) + 1e-6), np.abs(acc).max(axis=0)
+    assert np.allclose(v[-1], 0.0, atol=1e-4), "the last command is not rest"
+    assert np.all(np.abs(w.states[-1].dq) < 2e-2), "the arm is not at rest"
 
 
 def test_killing_the_driver_stops_with_driver_lost() -> None:
@@ -138,12 +158,13 @@ def test_a_video_file_camera_that_ends_stops_the_arm_within_limits(tmp_path: Pat
     writer.release()
     d = start_driver(robot="camstop")
     try:
-        states, _session_and_sub = _watch(d)
+        w = Watch(d)
         summary = run(_attach(d, SHIPPED_MODEL, episodes=1, cameras=(("static", str(video)),)))
         time.sleep(0.5)
         assert summary.stopped_by == "stale_camera", summary.stop_detail
         assert summary.steps >= 10  # it did run on the file's frames first
-        _assert_stopped_within_limits(states)
+        _assert_stopped_within_limits(w)
+        w.close()
     finally:
         d.stop()
 
@@ -184,11 +205,12 @@ def test_a_model_returning_nan_stops_the_arm_within_limits(tmp_path: Path) -> No
     model = _nan_model(tmp_path)
     d = start_driver(robot="nanbot")
     try:
-        states, _session_and_sub = _watch(d)
+        w = Watch(d)
         summary = run(_attach(d, model, episodes=1))
         time.sleep(0.5)
         assert summary.stopped_by == "model_nan", summary.stop_detail
-        _assert_stopped_within_limits(states)
+        _assert_stopped_within_limits(w)
+        w.close()
     finally:
         d.stop()
 

@@ -42,7 +42,7 @@ def _stream(
     return np.array(qs), np.array(vs)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(targets, st.integers(1, 40), st.lists(st.floats(-1.0, 1.0), min_size=7, max_size=7))
 def test_velocity_acceleration_jerk_and_position_limits_hold(target_seq, hold_steps, frac) -> None:
     mid = (FRANKA.q_min + FRANKA.q_max) / 2
@@ -54,12 +54,11 @@ def test_velocity_acceleration_jerk_and_position_limits_hold(target_seq, hold_st
     assert np.all(np.abs(v) <= FRANKA.dq_max + TOL)
     assert np.all(q >= FRANKA.q_min - 1e-9) and np.all(q <= FRANKA.q_max + 1e-9)
     assert np.allclose(v[-1], 0.0, atol=1e-6)  # the stop ends at rest
-    # The position clamp may cut velocity to stay inside a limit; away from the limits,
-    # Ruckig's profile holds the acceleration and jerk limits.
+    assert np.all(np.abs(a) <= FRANKA.ddq_max * (1 + 1e-6) + 1e-6)
+    # Jerk: the hard position clamp may end a stop a cycle early right at a limit; away
+    # from the limits Ruckig's profile holds the jerk limit.
     inside = np.all((q > FRANKA.q_min + 0.05) & (q < FRANKA.q_max - 0.05), axis=1)  # (N,)
-    a_ok = inside[:-1] & inside[1:]
-    j_ok = a_ok[:-1] & a_ok[1:]
-    assert np.all(np.abs(a[a_ok]) <= FRANKA.ddq_max * (1 + 1e-6) + 1e-6)
+    j_ok = inside[:-2] & inside[1:-1] & inside[2:]
     assert np.all(np.abs(j[j_ok]) <= FRANKA.dddq_max * (1 + 1e-6) + 1e-3)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from civil.runtime.transport import free_endpoint
 from civil.trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from civil.trainer.config import preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
@@ -162,7 +163,7 @@ def test_ddp_with_two_gloo_processes(tiny_pick_dataset: Path, tmp_path: Path) ->
             "--nproc_per_node",
             "2",
             "--master_port",
-            "0",
+            free_endpoint().rsplit(":", 1)[1],
             "-m",
             "civil.trainer",
             str(tiny_pick_dataset),
