@@ -67,7 +67,9 @@ def load_checkpoint(path: Path) -> Checkpoint:
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        raise CheckpointError(f"{path}: needs pickled code to load; refusing (not a civil checkpoint)") from None
+        raise CheckpointError(
+            f"{path}: needs pickled code to load; refusing (not a civil checkpoint)"
+        ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise CheckpointError(f"{path}: not a torch checkpoint ({first})") from None
