@@ -37,7 +37,7 @@ class SafetyStop(RuntimeError):
 @dataclass(frozen=True)
 class LoopConfig:
     max_episode_s: float = 20.0
-    stale_periods: float = 3.0  # frames or states older than this many policy periods stop the arm
+    stale_periods: float = 5.0  # frames or states older than this many policy periods stop the arm
     miss_streak: int = 5  # this many missed deadlines in a row stop the arm
     ready_timeout_s: float = 10.0  # for the first state and frames of an episode
 

@@ -76,8 +76,8 @@ class Region:
 
 
 # Where targets may be. "seen" regions are the train distributions'.
-TABLE = Region(x=(0.38, 0.64), y=(-0.28, 0.28))
-PICK_SEEN = (Region(x=(0.40, 0.55), y=(0.12, 0.28)), Region(x=(0.40, 0.55), y=(-0.28, -0.12)))
+TABLE = Region(x=(0.40, 0.64), y=(-0.25, 0.25))
+PICK_SEEN = (Region(x=(0.40, 0.55), y=(0.12, 0.25)), Region(x=(0.40, 0.55), y=(-0.25, -0.12)))
 PICK_OFFSET = (0.10, 0.0)  # the green block's offset from the red block in training
 LIGHT_SEEN = {
     "green button": Region(x=(0.42, 0.58), y=(0.08, 0.25)),
