@@ -6,8 +6,8 @@ paper-size (ResNet-18) model; and onnxruntime against torch eager for the same m
 
 Each model runs ``civil-run --robot sim`` (a real simulated driver over Zenoh, cameras at
 10 Hz, the policy at the model's 10 Hz, Ruckig at 250 Hz) for back-to-back episodes until
-the time is up; the runtime's peak resident memory comes from the OS (``ru_maxrss`` of the
-child). The engine comparison times one encoder+policy tick on the same inputs in
+the time is up; the runtime's peak resident memory (VmHWM) is measured in a separate process
+that loads the runtime and the model and runs 20 ticks. The engine comparison times one encoder+policy tick on the same inputs in
 onnxruntime and in torch eager mode, interleaved, in this process.
 """
 
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -72,25 +71,20 @@ def run_model(model: Path, seconds: float) -> dict[str, float]:
         "--json",
     ]
     t0 = time.perf_counter()
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=seconds + 600)
     wall = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
     if not lines:
         raise RuntimeError(f"civil-run failed: {proc.stderr[-2000:]}")
     s = json.loads(lines[-1])
     s["wall_s"] = wall
-    # ru_maxrss of children is the largest of any child so far (the driver counts too);
-    # measured per model in a fresh run, it is the larger of runtime and driver.
-    s["max_child_rss_mib"] = max(before, after) / 1024
     return s
 
 
 def runtime_rss_mib(model: Path) -> float:
     """Resident memory of a process that loaded the runtime and the model, nothing else."""
     code = (
-        "import resource, sys\n"
+        "import sys\n"
         "from civil.runtime.policy import PolicyRunner\n"
         "import civil.runtime.app, civil.runtime.telemetry\n"
         "import numpy as np\n"
@@ -99,7 +93,8 @@ def runtime_rss_mib(model: Path) -> float:
         "for _ in range(20):\n"
         "    s = p.encode_static(np.zeros((200, 200, 3), np.uint8)); e = p.encode_ego(np.zeros((84, 84, 3), np.uint8))\n"
         "    p.push(np.zeros(8, np.float32), s, e); p.act()\n"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+        # VmHWM belongs to this process image; ru_maxrss would carry the parent's over exec.
+        "print([int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')][0] / 1024)\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
