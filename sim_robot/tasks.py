@@ -227,6 +227,17 @@ def _block(
     )
 
 
+def _ball(name: str, xy: tuple[float, float]) -> ObjectSpec:
+    return ObjectSpec(
+        name,
+        shape="sphere",
+        size=(BLOCK,) * 3,
+        position=(xy[0], xy[1], BLOCK / 2),
+        rgba=(0.9, 0.85, 0.1, 1),
+        category="ball",
+    )
+
+
 def _lamp(light_on: bool) -> tuple[ObjectSpec, ...]:
     return (
         ObjectSpec(
@@ -320,14 +331,7 @@ def _pick(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         _block("red block", red, (0.85, 0.1, 0.1, 1), rng),
         _block("green block", green, (0.1, 0.7, 0.2, 1), rng),
         _block("blue block", place.sample(), (0.1, 0.2, 0.85, 1), rng),
-        ObjectSpec(
-            "yellow ball",
-            shape="sphere",
-            size=(0.05,) * 3,
-            position=(*place.sample(), 0.025),
-            rgba=(0.9, 0.85, 0.1, 1),
-            category="ball",
-        ),
+        _ball("yellow ball", place.sample()),
         *_lamp(light_on),
     )
     seen = any(r.contains(red) for r in PICK_SEEN)
@@ -396,14 +400,7 @@ def _stack(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         _block("blue block", blue, (0.1, 0.2, 0.85, 1), rng),
         _block("pink block", pink, (1.0, 0.45, 0.7, 1), rng),
         _block("toy block", place.sample(), _toy_rgba(split, light_on, rng), rng),
-        ObjectSpec(
-            "yellow ball",
-            shape="sphere",
-            size=(0.05,) * 3,
-            position=(*place.sample(), 0.025),
-            rgba=(0.9, 0.85, 0.1, 1),
-            category="ball",
-        ),
+        _ball("yellow ball", place.sample()),
         *_lamp(light_on),
     )
     return Scenario(
