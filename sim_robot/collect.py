@@ -9,6 +9,12 @@ the boxes of the task-relevant objects and the masks built from them (see datase
 The task-relevant objects are the ones the prompts name (grounded with a sentence-embedding
 model) plus the objects the markers sit on.
 
+The expert's executed actions carry a small random perturbation (``--action-noise``, joint
+velocity noise that drifts over a few steps), while the actions recorded are the expert's
+own: the demonstrations then show how the expert corrects a deviation, which a policy
+needs to recover from its own errors (the DART recipe). A human teleoperator's
+demonstrations hold such corrections naturally; a scripted expert's perfect paths do not.
+
 Play episodes put the task's objects in new places (drawn from the test distribution, with
 seeds no evaluation uses) and record observations, markers and masks, but no actions.
 """
@@ -25,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from civil.runtime.limits import FRANKA, N_JOINTS
 from civil.sim_robot.annotate import (
     boxes,
     marker_readings,
@@ -41,7 +48,7 @@ from civil.sim_robot.dataset import (
     Episode,
 )
 from civil.sim_robot.env import SimEnv
-from civil.sim_robot.expert import ScriptedExpert
+from civil.sim_robot.expert import JOINT_SPEED_CAP, ScriptedExpert
 from civil.sim_robot.tasks import (
     SPLITS,
     TASKS,
@@ -56,6 +63,34 @@ log = logging.getLogger(__name__)
 
 PLAY_SEED_OFFSET = 1_000_000  # play scenarios never share seeds with evaluation scenarios
 MAX_STEPS = 150  # control steps per episode (15 s at 10 Hz)
+ACTION_NOISE = 0.15  # rad/s, stationary std of the executed-action perturbation per joint
+NOISE_CORRELATION = 0.7  # per control step: the perturbation drifts over about 0.3 s
+NOISE_FADE_M = 0.08  # the perturbation fades out within this distance of each waypoint
+
+
+class ActionNoise:
+    """A first-order autoregressive perturbation of the joint velocities, per episode."""
+
+    def __init__(self, std: float, seed: int, correlation: float = NOISE_CORRELATION) -> None:
+        self.std = std
+        self.rho = correlation
+        self.rng = np.random.default_rng(seed)
+        self.value = np.zeros(N_JOINTS)
+
+    def __call__(self, action: np.ndarray, distance: float) -> np.ndarray:
+        """The action to execute for the expert's ``action`` (which is what gets recorded),
+        ``distance`` m from its waypoint: the perturbation fades out near a waypoint, so that
+        grasps and presses stay precise, and the arm is left still where the expert holds it
+        still (a gripper closing)."""
+        kick = self.rng.normal(0.0, self.std, N_JOINTS) * np.sqrt(1 - self.rho**2)
+        self.value = self.rho * self.value + kick
+        if self.std == 0 or not np.any(action[:N_JOINTS]):
+            return action
+        out = action.copy()
+        cap = FRANKA.dq_max * JOINT_SPEED_CAP
+        fade = min(1.0, distance / NOISE_FADE_M)
+        out[:N_JOINTS] = np.clip(action[:N_JOINTS] + fade * self.value, -cap, cap)
+        return out
 
 
 @dataclass(frozen=True)
@@ -70,6 +105,7 @@ class CollectConfig:
     append: bool = False
     control_hz: float = 10.0
     max_steps: int = MAX_STEPS
+    action_noise: float = ACTION_NOISE
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -80,6 +116,10 @@ class CollectConfig:
         if self.episodes < 0 or self.play < 0:
             raise ValueError(
                 f"CollectConfig.episodes and play must be >= 0, got {self.episodes}, {self.play}"
+            )
+        if not (np.isfinite(self.action_noise) and self.action_noise >= 0):
+            raise ValueError(
+                f"CollectConfig.action_noise must be >= 0 rad/s, got {self.action_noise}"
             )
         if self.max_steps <= 0:
             raise ValueError(f"CollectConfig.max_steps must be positive, got {self.max_steps}")
@@ -146,8 +186,10 @@ def run_episode(
     box_order: tuple[str, ...],
     max_steps: int,
     record_actions: bool,
+    noise: ActionNoise | None = None,
 ) -> tuple[Episode, bool]:
-    """Run the expert on one scenario; return the recorded episode and whether it succeeded."""
+    """Run the expert on one scenario; return the recorded episode and whether it succeeded.
+    With ``noise`` the executed actions are perturbed; the recorded ones are the expert's."""
     obs = env.reset(scenario)
     relevant = annotator.relevant(env, scenario)
     expert = ScriptedExpert(env.world, scenario, env.control_hz)
@@ -163,7 +205,7 @@ def run_episode(
         for k, v in annotator.frame(env, obs, scenario, relevant, box_order).items():
             rows[k].append(v)
         actions.append(u.astype(np.float32))
-        env.step(u)
+        env.step(u if noise is None else noise(u, expert.distance))
         if env.success():
             success = True
             break
@@ -277,13 +319,20 @@ def collect(
                         break
                     report.attempts += 1
                     episode, ok = run_episode(
-                        env, scenario, annotator, box_order, config.max_steps, record_actions=True
+                        env,
+                        scenario,
+                        annotator,
+                        box_order,
+                        config.max_steps,
+                        record_actions=True,
+                        noise=ActionNoise(config.action_noise, seed=index),
                     )
                     if not ok:
                         report.failures += 1
                         log.info("expert failed on %s scenario %d; skipped", scenario.task, index)
                         continue
                     episode.attrs["source_index"] = index
+                    episode.attrs["action_noise"] = config.action_noise
                     writer.add(episode)
                     report.demos += 1
                     report.steps += len(episode)
@@ -296,9 +345,16 @@ def collect(
                 while report.play < want_play:
                     scenario = sample_scenario(config.task, "test", index)
                     episode, _ = run_episode(
-                        env, scenario, annotator, box_order, config.max_steps, record_actions=False
+                        env,
+                        scenario,
+                        annotator,
+                        box_order,
+                        config.max_steps,
+                        record_actions=False,
+                        noise=ActionNoise(config.action_noise, seed=index),
                     )
                     episode.attrs["source_index"] = index
+                    episode.attrs["action_noise"] = config.action_noise
                     index += 1
                     writer.add(episode, play=True)
                     report.play += 1
@@ -343,6 +399,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=SPLITS, default="train", help="scenario distribution")
     p.add_argument("--scenarios", type=Path, help="a scenario file instead of --split/--seed")
     p.add_argument("--append", action="store_true", help="continue an existing file")
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=ACTION_NOISE,
+        metavar="RAD_S",
+        help="std of the perturbation of the executed joint velocities (0: none); "
+        "the recorded actions are the expert's own",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -364,6 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             split=args.split,
             scenarios=args.scenarios,
             append=args.append,
+            action_noise=args.action_noise,
             progress=not args.no_progress,
         )
         if config.scenarios is not None:

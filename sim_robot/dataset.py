@@ -7,7 +7,9 @@ The collector writes it and the trainer reads it; this module needs only numpy a
                                        size, intrinsics K, extrinsics), marker_dim,
                                        marked, relevant, state_names, action_names, total
     /data/demo_N                attrs: num_samples, scenario (JSON), prompts (JSON),
-                                       relevant (JSON), seen, success
+                                       relevant (JSON), seen, success, source_index,
+                                       action_noise (rad/s std of the perturbation of the
+                                       executed actions; the recorded ones are the expert's)
     /data/demo_N/actions        (T, 8) float32   u: 7 joint velocities rad/s + gripper 0/1
     /data/demo_N/obs/state      (T, 8) float32   x: 7 joint angles rad + gripper width m
     /data/demo_N/obs/static_image (T, 200, 200, 3) uint8

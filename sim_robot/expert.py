@@ -87,6 +87,7 @@ class ScriptedExpert:
         self._steps_on = 0
         self._waited = 0
         self._cap = FRANKA.dq_max * JOINT_SPEED_CAP
+        self.distance = math.inf  # m from the grasp point to the current waypoint, last step
 
     @property
     def done(self) -> bool:
@@ -98,6 +99,7 @@ class ScriptedExpert:
         pos, yaw = self.world.grasp_pose()
         goal = np.asarray(wp.position)
         err = goal - pos
+        self.distance = float(np.linalg.norm(err))
         yaw_err = _wrap(wp.yaw - yaw)
         reached = np.linalg.norm(err) < REACHED_M and abs(yaw_err) < REACHED_RAD
         self._steps_on += 1

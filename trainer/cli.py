@@ -2,6 +2,7 @@
 
     civil-train DATA.hdf5 --method civil|bc|explicit|implicit --preset fast|paper --out model.pt
                 [--epochs N] [--phase2-epochs N] [--seed S] [--init-weights FILE]
+                [--demos N [--play M]]
 
 Under ``torchrun --nproc_per_node N -m civil.trainer ...`` it trains with
 DistributedDataParallel and rank 0 writes the checkpoint.
@@ -33,6 +34,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phase2-epochs", type=int)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--demos",
+        type=int,
+        default=0,
+        help="train on the first N demonstrations of the file and up to as many play episodes (0: all)",
+    )
+    p.add_argument(
+        "--play", type=int, help="play episodes to use with --demos (default: up to as many)"
+    )
+    p.add_argument(
         "--init-weights", type=Path, help="a torchvision ResNet-18 state_dict file (paper preset)"
     )
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
@@ -52,6 +62,11 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         overrides: dict = {"seed": args.seed, "bf16": not args.no_bf16, "threads": args.threads}
+        if args.demos:
+            overrides["demos"] = args.demos
+            overrides["play"] = args.demos if args.play is None else args.play
+        elif args.play is not None:
+            raise ValueError("--play goes with --demos")
         base = preset(args.preset, args.method)
         if args.epochs is not None:
             overrides["epochs"] = args.epochs

@@ -126,6 +126,8 @@ class TrainConfig:
     bf16: bool = True  # bfloat16 autocast on the CPU, channels_last convolutions
     shift_px: int = 2  # random-shift augmentation of the camera images, px (phase 1 and 2)
     threads: int = 0  # torch threads (0: leave torch's default)
+    demos: int = 0  # train on the first this many demonstrations (0: all)
+    play: int = -1  # and the first this many play episodes (-1: all)
 
     def __post_init__(self) -> None:
         MethodSwitches.of(self.method)
@@ -140,6 +142,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.shift_px < 0 or self.lr_halving_epochs < 0 or self.threads < 0:
             raise ValueError("TrainConfig.shift_px, lr_halving_epochs and threads must be >= 0")
+        if self.demos < 0 or self.play < -1:
+            raise ValueError(
+                f"TrainConfig.demos must be >= 0 and play >= -1, got {self.demos}, {self.play}"
+            )
 
     @property
     def switches(self) -> MethodSwitches:

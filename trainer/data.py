@@ -36,8 +36,13 @@ class Frames:
     seen: list[bool]  # per demonstration: target region seen in training
 
 
-def load_frames(path: Path) -> Frames:
-    """Read a dataset into memory, refusing one whose shapes are not the format's."""
+def load_frames(path: Path, demos: int = 0, play: int = -1) -> Frames:
+    """Read a dataset into memory, refusing one whose shapes are not the format's.
+
+    ``demos`` > 0 keeps the first that many demonstrations (the file must hold them), and
+    ``play`` >= 0 the first that many play episodes, or all of them if the file holds fewer:
+    a smaller dataset collected the same way, for learning curves.
+    """
     with Dataset(path) as ds:
         shapes = expected_shapes(ds.meta)
         cols: dict[str, list[np.ndarray]] = {
@@ -55,16 +60,21 @@ def load_frames(path: Path) -> Frames:
         spans: dict[bool, list[tuple[int, int]]] = {False: [], True: []}
         seen: list[bool] = []
         n = 0
-        for play in (False, True):
-            for name in ds.names(play):
-                g = ds.group(name, play)
+        limits = {False: demos if demos > 0 else None, True: play if play >= 0 else None}
+        for is_play in (False, True):
+            names = ds.names(is_play)
+            limit = limits[is_play]
+            if limit is not None and limit > len(names) and not is_play:
+                raise DatasetError(f"{path}: holds {len(names)} demonstrations, {limit} asked for")
+            for name in names[:limit]:
+                g = ds.group(name, is_play)
                 obs = g["obs"]
                 t = int(obs["state"].shape[0])
                 for key in cols:
                     if key == "actions":
                         arr = (
                             g["actions"][()]
-                            if not play
+                            if not is_play
                             else np.full((t, shapes["actions"][0]), np.nan, np.float32)
                         )
                     else:
@@ -74,8 +84,8 @@ def load_frames(path: Path) -> Frames:
                             f"{path}: {name}/{key} has shape {arr.shape}, expected {(t, *shapes[key])}"
                         )
                     cols[key].append(arr)
-                spans[play].append((n, t))
-                if not play:
+                spans[is_play].append((n, t))
+                if not is_play:
                     seen.append(bool(g.attrs.get("seen", False)))
                 n += t
         if not spans[False]:

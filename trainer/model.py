@@ -32,13 +32,22 @@ def preprocess(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 
 class SpatialSoftmax(nn.Module):
-    """Expected image coordinates of each channel's softmax: (B, C, H, W) -> (B, 2C) in [-1, 1]."""
+    """Expected image coordinates of each channel's softmax: (B, C, H, W) -> (B, 2C) in [-1, 1].
+
+    Each channel has a learnt temperature, so that a keypoint can sharpen onto one small
+    object instead of averaging over the image (a 5 cm block is a few pixels wide).
+    """
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.log_gain = nn.Parameter(torch.zeros(1, channels, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
         ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=torch.float32)
         xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=torch.float32)
-        p = torch.softmax(x.float().reshape(b, c, h * w), dim=-1).reshape(b, c, h, w)
+        logits = x.float().reshape(b, c, h * w) * self.log_gain.exp()
+        p = torch.softmax(logits, dim=-1).reshape(b, c, h, w)
         ex = (p.sum(dim=2) * xs).sum(dim=-1)  # (B, C)
         ey = (p.sum(dim=3) * ys).sum(dim=-1)
         return torch.cat([ex, ey], dim=1)
@@ -62,7 +71,7 @@ class SmallCNN(nn.Module):
             c_in = c
         self.body = nn.Sequential(*layers)
         self.keypoints = nn.Conv2d(c_in, keypoints, 1)
-        self.softmax = SpatialSoftmax()
+        self.softmax = SpatialSoftmax(keypoints)
         self.head = nn.Sequential(
             nn.Linear(2 * keypoints, 256), nn.ReLU(inplace=True), nn.Linear(256, out_dim)
         )

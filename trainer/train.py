@@ -247,7 +247,7 @@ def train(
     rng = np.random.default_rng([config.seed, rank])
     if config.threads:
         torch.set_num_threads(config.threads)
-    frames = load_frames(data_path)
+    frames = load_frames(data_path, config.demos, config.play)
     meta = frames.meta
     cfg = config.model
     if cfg.marker_dim != meta.marker_dim:
@@ -429,6 +429,7 @@ def train(
         "dataset": str(data_path),
         "train_episodes": train_eps,
         "val_episodes": val_eps,
+        "play_episodes": len(frames.play),
         "world_size": world,
     }
     return TrainResult(

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from civil.runtime.transport import free_endpoint
+from civil.sim_robot.dataset import DatasetError
 from civil.trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from civil.trainer.config import preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
@@ -58,6 +59,21 @@ def test_windows_and_normalisation_come_from_the_training_episodes(tiny_pick_dat
         norm.state_mean, frames.state[idx].numpy().mean(0), rtol=1e-5, atol=1e-6
     )
     assert np.isfinite(norm.marker_mean).all()
+
+
+def test_a_subset_of_demos_and_play_is_the_first_episodes(tiny_pick_dataset: Path) -> None:
+    whole = load_frames(tiny_pick_dataset)
+    part = load_frames(tiny_pick_dataset, demos=3, play=1)
+    assert len(part.episodes) == 3 and len(part.play) == 1
+    n = sum(t for _, t in part.episodes)
+    assert n == sum(t for _, t in whole.episodes[:3])
+    assert torch.equal(part.state[:n], whole.state[:n])
+    play_start = whole.play[0][0]
+    assert torch.equal(part.state[n:], whole.state[play_start : play_start + part.play[0][1]])
+    with pytest.raises(DatasetError, match="holds 6 demonstrations, 7 asked for"):
+        load_frames(tiny_pick_dataset, demos=7)
+    assert load_frames(tiny_pick_dataset, play=0).play == []
+    assert len(load_frames(tiny_pick_dataset, demos=2, play=5).play) == 2  # all there are
 
 
 @pytest.mark.parametrize("method", ["civil", "bc"])
@@ -137,6 +153,8 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             str(out),
             "--epochs",
             "1",
+            "--demos",
+            "4",
             "--no-progress",
         ],
         capture_output=True,
@@ -144,6 +162,10 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
+    ck = load_checkpoint(out)
+    assert (ck.config.demos, ck.config.play) == (4, 4)
+    assert sorted(ck.meta["train_episodes"] + ck.meta["val_episodes"]) == [0, 1, 2, 3]
+    assert ck.meta["play_episodes"] == 2  # the file holds 2
     bad = subprocess.run(
         [sys.executable, "-m", "civil.trainer", str(tmp_path / "nope.hdf5"), "--out", str(out)],
         capture_output=True,

@@ -1,0 +1,355 @@
+"""Reproduction: CIVIL against BC and the ablations, on scenarios no one trained on.
+
+    python bench/reproduce.py [--out runs/reproduce] [--tasks pick light stack]
+                              [--demos 10 20 40] [--seeds 0 1 2]
+                              [--methods civil bc explicit implicit] [--episodes 50]
+    python bench/reproduce.py --report-only [--out runs/reproduce]
+
+For each task and seed it collects the largest number of demonstrations asked for (with as
+many play episodes) once; the smaller sizes train on the first N demonstrations and the
+first N play episodes of that file (``civil-train --demos N``), so a learning curve
+compares the same demonstrations. For each (task, N, seed, method) it trains with the fast
+preset, exports, and evaluates with ``civil-eval`` on the test split, seen and unseen target
+regions reported apart. Every step is the project's own command line, run as a subprocess.
+
+It resumes: a step whose output exists is skipped (checkpoints, exports and results are
+all written atomically), so running it again after an interruption goes on where it
+stopped. It prints one line per step, and at the end (or with ``--report-only``, from
+whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
+``table.md`` and ``figure.png`` under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+METHODS = ("civil", "bc", "explicit", "implicit")
+TASKS = ("pick", "light", "stack")
+RATES = ("success_rate", "seen_success_rate", "unseen_success_rate")
+EVAL_SEED = 500_000  # test scenarios: the same for every method, never a collection seed
+DATA_SEED_STRIDE = 10_000  # collection seeds of one reproduction seed
+
+
+@dataclass(frozen=True)
+class Run:
+    task: str
+    demos: int
+    seed: int
+    method: str
+
+    def folder(self, out: Path) -> Path:
+        return out / self.task / f"demos{self.demos}" / f"seed{self.seed}"
+
+    def label(self) -> str:
+        return f"{self.task} N={self.demos} seed={self.seed} {self.method}"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class Steps:
+    """Runs each step as a subprocess unless its output exists; logs one line per step."""
+
+    def __init__(self, out: Path, dry_run: bool) -> None:
+        self.out = out
+        self.dry_run = dry_run
+        self.t0 = time.perf_counter()
+        out.mkdir(parents=True, exist_ok=True)
+        self.log = out / "reproduce.log"
+
+    def _say(self, text: str) -> None:
+        line = f"[{time.perf_counter() - self.t0:7.0f} s] {text}"
+        print(line, flush=True)
+        with self.log.open("a") as f:
+            f.write(line + "\n")
+
+    def run(self, what: str, output: Path | None, argv: list[str]) -> bool:
+        """Run ``argv`` to make ``output`` (None: always run); False when it failed (the
+        reason is logged)."""
+        if output is not None and output.exists():
+            self._say(f"{what}: done before ({output})")
+            return True
+        if self.dry_run:
+            self._say(f"{what}: would run {' '.join(argv)}")
+            return False
+        self._say(f"{what}: {' '.join(argv)}")
+        t = time.perf_counter()
+        proc = subprocess.run(argv, check=False, capture_output=True, text=True)
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+            self._say(f"{what}: FAILED (exit {proc.returncode}): {tail[0]}")
+            return False
+        self._say(f"{what}: ok in {time.perf_counter() - t:.0f} s")
+        if output is not None and output.suffix == ".json":
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+            if not lines:
+                self._say(f"{what}: FAILED: no JSON line in the output")
+                return False
+            _atomic_write(output, lines[-1] + "\n")
+        return True
+
+
+def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path | None:
+    """The dataset of one task and seed, collected (or completed) once per invocation.
+
+    ``civil-collect --append`` records only the episodes a file still lacks and finishes it,
+    so it also completes a file an interrupted collection left behind.
+    """
+    path = steps.out / task / f"seed{seed}-data.hdf5"
+    if (task, seed) in ready:
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    argv = [
+        "civil-collect",
+        "--task",
+        task,
+        "--episodes",
+        str(demos),
+        "--play",
+        str(demos),
+        "--seed",
+        str(seed * DATA_SEED_STRIDE),
+        "--out",
+        str(path),
+        "--append",
+        "--no-progress",
+    ]
+    if not steps.run(f"collect {task} seed={seed} ({demos} demos + {demos} play)", None, argv):
+        return None
+    ready.add((task, seed))
+    return path
+
+
+def one_run(steps: Steps, run: Run, data: Path, episodes: int) -> Path | None:
+    folder = run.folder(steps.out)
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt, model, result = (
+        folder / f"{run.method}.pt",
+        folder / run.method,
+        folder / f"{run.method}.eval.json",
+    )
+    ok = steps.run(
+        f"train {run.label()}",
+        ckpt,
+        [
+            "civil-train",
+            str(data),
+            "--method",
+            run.method,
+            "--preset",
+            "fast",
+            "--demos",
+            str(run.demos),
+            "--seed",
+            str(run.seed),
+            "--out",
+            str(ckpt),
+            "--no-progress",
+        ],
+    )
+    ok = ok and steps.run(
+        f"export {run.label()}", model, ["civil-export", str(ckpt), "--out", str(model)]
+    )
+    ok = ok and steps.run(
+        f"eval {run.label()}",
+        result,
+        [
+            "civil-eval",
+            "--model",
+            str(model),
+            "--task",
+            run.task,
+            "--split",
+            "test",
+            "--episodes",
+            str(episodes),
+            "--seed",
+            str(EVAL_SEED),
+            "--plot",
+            str(folder / f"{run.method}.eval.png"),
+            "--json",
+        ],
+    )
+    return result if ok else None
+
+
+# ---------------------------------------------------------------- the report
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    if not values:
+        return math.nan, math.nan
+    m = sum(values) / len(values)
+    if len(values) < 2:
+        return m, math.nan
+    return m, math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1))
+
+
+def collect_results(out: Path) -> list[dict]:
+    rows = []
+    for path in sorted(out.glob("*/demos*/seed*/*.eval.json")):
+        seed_dir, demos_dir, task_dir = path.parent, path.parent.parent, path.parent.parent.parent
+        doc = json.loads(path.read_text())
+        rows.append(
+            {
+                "task": task_dir.name,
+                "demos": int(demos_dir.name.removeprefix("demos")),
+                "seed": int(seed_dir.name.removeprefix("seed")),
+                "method": path.name.removesuffix(".eval.json"),
+                **{k: doc.get(k) for k in (*RATES, "episodes", "seen_episodes", "unseen_episodes")},
+            }
+        )
+    return rows
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["task"], r["demos"], r["method"]), []).append(r)
+    out = []
+    for (task, demos, method), rs in sorted(
+        groups.items(), key=lambda kv: (TASKS.index(kv[0][0]), kv[0][1], METHODS.index(kv[0][2]))
+    ):
+        entry = {"task": task, "demos": demos, "method": method, "seeds": len(rs)}
+        for k in RATES:
+            vals = [r[k] for r in rs if r[k] is not None]
+            entry[k], entry[k.replace("rate", "std")] = _mean_std(vals)
+        entry["episodes_per_seed"] = rs[0]["episodes"]
+        out.append(entry)
+    return out
+
+
+def _fmt(m: float, s: float) -> str:
+    if math.isnan(m):
+        return "-"
+    return f"{m:.2f}" if math.isnan(s) else f"{m:.2f} ± {s:.2f}"
+
+
+def table(summary: list[dict]) -> str:
+    lines = [
+        "| task | demos | method | seeds | all | seen | unseen |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: |",
+    ]
+    for e in summary:
+        cells = [_fmt(e[k], e[k.replace("rate", "std")]) for k in RATES]
+        lines.append(
+            f"| {e['task']} | {e['demos']} | {e['method']} | {e['seeds']} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def figure(summary: list[dict], path: Path) -> None:
+    """Success on unseen (solid) and seen (dashed) target regions against the number of
+    demonstrations, one panel per task, one colour per method, bars = spread over seeds."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    tasks = [t for t in TASKS if any(e["task"] == t for e in summary)]
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(4.2 * max(1, len(tasks)), 3.6))
+    axes = [axes] if len(tasks) <= 1 else list(axes)
+    colours = dict(zip(METHODS, ("tab:orange", "tab:blue", "tab:green", "tab:purple"), strict=True))
+    for ax, task in zip(axes, tasks, strict=False):
+        for method in METHODS:
+            es = sorted(
+                (e for e in summary if e["task"] == task and e["method"] == method),
+                key=lambda e: e["demos"],
+            )
+            if not es:
+                continue
+            n = [e["demos"] for e in es]
+            for key, style in (("unseen_success_rate", "-"), ("seen_success_rate", "--")):
+                m = [e[key] for e in es]
+                s = [
+                    0.0
+                    if math.isnan(e[key.replace("rate", "std")])
+                    else e[key.replace("rate", "std")]
+                    for e in es
+                ]
+                ax.errorbar(
+                    n,
+                    m,
+                    yerr=s,
+                    fmt=style + "o",
+                    color=colours[method],
+                    capsize=3,
+                    label=f"{method} ({'unseen' if style == '-' else 'seen'})",
+                )
+        ax.set_title(task)
+        ax.set_xlabel("demonstrations")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate (test split)")
+    axes[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def report(out: Path) -> list[dict]:
+    summary = summarise(collect_results(out))
+    text = table(summary)
+    _atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    _atomic_write(out / "table.md", text + "\n")
+    if summary:
+        figure(summary, out / "figure.png")
+    print(text)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=Path("runs/reproduce"))
+    p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    p.add_argument("--demos", nargs="+", type=int, default=[10, 20, 40])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--episodes", type=int, default=50, help="test episodes per evaluation")
+    p.add_argument("--report-only", action="store_true", help="summarise finished runs only")
+    p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
+    args = p.parse_args(argv)
+    if min(args.demos) < 2 or args.episodes < 1:
+        p.error("--demos must be >= 2 (one episode is held out) and --episodes >= 1")
+    if not args.report_only:
+        steps = Steps(args.out, args.dry_run)
+        runs = [
+            Run(task, n, seed, method)
+            for task in args.tasks
+            for seed in args.seeds
+            for n in sorted(args.demos, reverse=True)
+            for method in args.methods
+        ]
+        failed = 0
+        ready: set = set()
+        for i, run in enumerate(runs, 1):
+            print(f"--- run {i}/{len(runs)}: {run.label()}", flush=True)
+            data = dataset(steps, run.task, run.seed, max(args.demos), ready)
+            if data is None:
+                failed += 1
+                continue
+            failed += one_run(steps, run, data, args.episodes) is None
+        if failed:
+            print(
+                f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",
+                file=sys.stderr,
+            )
+    report(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

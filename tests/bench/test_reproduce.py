@@ -1,0 +1,75 @@
+"""The reproduction script's resumable steps and its report (table, JSON, figure)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def reproduce():
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "bench" / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce"] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_step_runs_once_and_is_skipped_when_its_output_exists(reproduce, tmp_path: Path) -> None:
+    steps = reproduce.Steps(tmp_path / "out", dry_run=False)
+    result = tmp_path / "r.eval.json"
+    counter = tmp_path / "count"
+    code = (
+        f"import pathlib; p = pathlib.Path({str(counter)!r}); "
+        "p.write_text(str(int(p.read_text() or 0) + 1) if p.exists() else '1'); "
+        "print('progress'); print('{\"success_rate\": 0.5}')"
+    )
+    assert steps.run("eval", result, [sys.executable, "-c", code])
+    assert json.loads(result.read_text()) == {"success_rate": 0.5}
+    assert steps.run("eval", result, [sys.executable, "-c", code])  # resumed: skipped
+    assert counter.read_text() == "1"
+    failing = [sys.executable, "-c", "import sys; sys.exit('civil-eval: no such model')"]
+    assert not steps.run("eval", tmp_path / "other.eval.json", failing)
+    assert not (tmp_path / "other.eval.json").exists()
+    log = (tmp_path / "out" / "reproduce.log").read_text()
+    assert "done before" in log and "FAILED (exit 1): civil-eval: no such model" in log
+
+
+def _result(out: Path, task: str, demos: int, seed: int, method: str, unseen: float) -> None:
+    folder = out / task / f"demos{demos}" / f"seed{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "success_rate": unseen,
+        "seen_success_rate": 1.0,
+        "unseen_success_rate": unseen,
+        "episodes": 50,
+        "seen_episodes": 10,
+        "unseen_episodes": 40,
+    }
+    (folder / f"{method}.eval.json").write_text(json.dumps(doc))
+
+
+def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> None:
+    for seed, (civil, bc) in enumerate([(0.8, 0.2), (0.9, 0.4), (1.0, 0.3)]):
+        _result(tmp_path, "pick", 40, seed, "civil", civil)
+        _result(tmp_path, "pick", 40, seed, "bc", bc)
+    _result(tmp_path, "light", 10, 0, "civil", 0.5)
+    summary = reproduce.report(tmp_path)
+    by = {(e["task"], e["demos"], e["method"]): e for e in summary}
+    civil = by[("pick", 40, "civil")]
+    assert civil["seeds"] == 3
+    assert civil["unseen_success_rate"] == pytest.approx(0.9)
+    assert civil["unseen_success_std"] == pytest.approx(0.1)
+    assert by[("pick", 40, "bc")]["unseen_success_rate"] == pytest.approx(0.3)
+    assert by[("light", 10, "civil")]["seeds"] == 1
+    table = (tmp_path / "table.md").read_text()
+    assert "| pick | 40 | civil | 3 | 0.90 ± 0.10 | 1.00 ± 0.00 | 0.90 ± 0.10 |" in table
+    assert "| light | 10 | civil | 1 | 0.50 | 1.00 | 0.50 |" in table
+    assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    assert (tmp_path / "figure.png").stat().st_size > 5000
