@@ -161,8 +161,11 @@ def common_meta(ck: Checkpoint, int8: bool) -> dict[str, Any]:
                 "action_std",
                 "marker_mean",
                 "marker_std",
+                "grasp_mean",
+                "grasp_std",
             )
         },
+        "grasp_point": cfg.grasp_point,
         "franka_limits": FRANKA.to_json(),
         "state_names": [f"q{i}" for i in range(1, 8)] + ["gripper_width"],
         "action_names": [f"dq{i}" for i in range(1, 8)] + ["gripper"],

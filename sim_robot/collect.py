@@ -63,7 +63,7 @@ log = logging.getLogger(__name__)
 
 PLAY_SEED_OFFSET = 1_000_000  # play scenarios never share seeds with evaluation scenarios
 MAX_STEPS = 150  # control steps per episode (15 s at 10 Hz)
-ACTION_NOISE = 0.15  # rad/s, stationary std of the executed-action perturbation per joint
+ACTION_NOISE = 0.0  # rad/s, stationary std of the executed-action perturbation per joint
 NOISE_CORRELATION = 0.7  # per control step: the perturbation drifts over about 0.3 s
 NOISE_FADE_M = 0.08  # the perturbation fades out within this distance of each waypoint
 

@@ -66,6 +66,7 @@ class ModelConfig:
     cnn_channels: tuple[int, ...] = (32, 64, 64, 64)
     cnn_strides: tuple[int, ...] = (2, 1, 2, 1)  # keypoint maps at 1/4 of the input size
     keypoints: int = 32  # spatial-softmax keypoints of the small CNN
+    grasp_point: bool = True  # the state token also sees the grasp point (forward kinematics)
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -114,8 +115,8 @@ class TrainConfig:
     method: str = "civil"
     preset: str = "fast"
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: int = 60  # phase 1
-    phase2_epochs: int = 10
+    epochs: int = 50  # phase 1
+    phase2_epochs: int = 20
     batch_windows: int = 128  # windows (samples) per batch
     chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
     lr: float = 1e-3

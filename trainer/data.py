@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from civil.sim_robot.dataset import Dataset, DatasetError, DatasetMeta, expected_shapes
+from civil.trainer.kinematics import GraspPoint
 
 MIN_STD = 1e-3
 
@@ -124,6 +125,8 @@ class Normalisation:
     action_std: np.ndarray
     marker_mean: np.ndarray
     marker_std: np.ndarray
+    grasp_mean: np.ndarray  # of the grasp point from the joint positions (forward kinematics)
+    grasp_std: np.ndarray
 
     @classmethod
     def fit(cls, frames: Frames, episodes: list[int]) -> Normalisation:
@@ -134,6 +137,8 @@ class Normalisation:
         state = frames.state[idx].numpy()
         actions = frames.actions[idx].numpy()
         markers = frames.markers[idx].numpy()
+        with torch.no_grad():
+            grasp = GraspPoint()(frames.state[idx, :7]).numpy()
         seen = ~np.isnan(markers).any(axis=1)
         m = markers[seen] if seen.any() else np.zeros((1, markers.shape[1]), np.float32)
         return cls(
@@ -143,6 +148,8 @@ class Normalisation:
             action_std=np.maximum(actions.std(0), MIN_STD),
             marker_mean=m.mean(0),
             marker_std=np.maximum(m.std(0), MIN_STD),
+            grasp_mean=grasp.mean(0),
+            grasp_std=np.maximum(grasp.std(0), MIN_STD),
         )
 
 

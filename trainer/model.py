@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from civil.trainer.config import ModelConfig
+from civil.trainer.kinematics import GraspPoint
 
 # ---------------------------------------------------------------- image encoders
 
@@ -221,7 +222,7 @@ class Policy(nn.Module):
         super().__init__()
         d = cfg.token_dim
         self.window = cfg.window
-        self.embed_state = nn.Linear(cfg.state_dim, d)
+        self.embed_state = nn.Linear(cfg.state_dim + (3 if cfg.grasp_point else 0), d)
         self.embed_explicit = nn.Linear(cfg.marker_dim, d)
         self.embed_static = nn.Linear(cfg.static_implicit_dim, d)
         self.embed_ego = nn.Linear(cfg.ego_dim, d)
@@ -288,7 +289,8 @@ class CivilModel(nn.Module):
     statistics of states, actions and markers as buffers.
 
     The marker network h is the identity (as in the paper): phi_explicit is compared with
-    the normalised marker readings directly.
+    the normalised marker readings directly. With ``cfg.grasp_point`` the state token gets
+    the grasp point computed from the joint positions by the Franka's forward kinematics.
     """
 
     def __init__(self, cfg: ModelConfig, with_causal: bool) -> None:
@@ -297,10 +299,12 @@ class CivilModel(nn.Module):
         self.encoders = Encoders(cfg)
         self.causal = Encoders(cfg) if with_causal else None
         self.policy = Policy(cfg)
+        self.kinematics = GraspPoint() if cfg.grasp_point else None
         for name, dim in (
             ("state", cfg.state_dim),
             ("action", cfg.action_dim),
             ("marker", cfg.marker_dim),
+            ("grasp", 3),
         ):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -310,7 +314,13 @@ class CivilModel(nn.Module):
         return self.causal if self.causal is not None else self.encoders
 
     def normalise_state(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.state_mean) / self.state_std
+        """Raw states (..., 8) -> the state token's normalised input (the joint positions
+        and gripper width, and the grasp point where the config asks for it)."""
+        out = (x - self.state_mean) / self.state_std
+        if self.kinematics is None:
+            return out
+        grasp = (self.kinematics(x[..., :7]) - self.grasp_mean) / self.grasp_std
+        return torch.cat([out, grasp], dim=-1)
 
     def denormalise_action(self, a: torch.Tensor) -> torch.Tensor:
         return a * self.action_std + self.action_mean

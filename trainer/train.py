@@ -259,7 +259,7 @@ def train(
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=sw.phase2)
-    for name in ("state", "action", "marker"):
+    for name in ("state", "action", "marker", "grasp"):
         getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(norm, f"{name}_mean")))
         getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(norm, f"{name}_std")))
     if init_weights is not None:

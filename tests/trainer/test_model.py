@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, preset
+from civil.trainer.kinematics import GraspPoint
 from civil.trainer.model import CivilModel, Policy, ResNet18
 from civil.trainer.train import explicit_loss, masked
 
@@ -44,7 +45,8 @@ def test_policy_is_block_causal_in_time() -> None:
     cfg = ModelConfig()
     policy = Policy(cfg).eval()
     t = cfg.window
-    args = [torch.randn(1, t, d) for d in (8, cfg.marker_dim, cfg.static_implicit_dim, cfg.ego_dim)]
+    dims = (policy.embed_state.in_features, cfg.marker_dim, cfg.static_implicit_dim, cfg.ego_dim)
+    args = [torch.randn(1, t, d) for d in dims]
     # The last step's action depends on every step of the window...
     out = policy(*args)
     changed = [a.clone() for a in args]
@@ -54,6 +56,43 @@ def test_policy_is_block_causal_in_time() -> None:
     steps = torch.arange(t).repeat_interleave(Policy.TOKENS)
     allowed = torch.isfinite(policy.mask)
     assert torch.equal(allowed, steps[None, :] <= steps[:, None])
+
+
+def test_grasp_point_is_the_simulated_frankas() -> None:
+    import pybullet as pb
+
+    from civil.sim_robot.scene import Scene
+    from civil.sim_robot.world import ARM_JOINTS, GRASP_LINK, World
+
+    client = pb.connect(pb.DIRECT)
+    try:
+        world = World.create(client, Scene())
+        q = np.random.default_rng(0).uniform(-2.5, 2.5, (40, 7))
+        want = []
+        for row in q:
+            for j, qj in zip(ARM_JOINTS, row, strict=True):
+                pb.resetJointState(world.robot, j, float(qj), physicsClientId=client)
+            link = pb.getLinkState(
+                world.robot, GRASP_LINK, computeForwardKinematics=True, physicsClientId=client
+            )
+            want.append(link[4])
+    finally:
+        pb.disconnect(client)
+    got = GraspPoint()(torch.tensor(q, dtype=torch.float32)[None]).numpy()[0]
+    np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
+
+
+def test_state_token_sees_the_grasp_point_only_when_asked() -> None:
+    x = torch.randn(2, 5, 8)
+    with_grasp = CivilModel(ModelConfig(), with_causal=False)
+    without = CivilModel(ModelConfig(grasp_point=False), with_causal=False)
+    assert with_grasp.normalise_state(x).shape == (2, 5, 11)
+    assert without.normalise_state(x).shape == (2, 5, 8)
+    np.testing.assert_allclose(
+        with_grasp.normalise_state(x)[..., 8:].numpy(),
+        GraspPoint()(x[..., :7]).numpy(),
+        atol=1e-6,
+    )
 
 
 def test_paper_preset_is_the_papers_recipe() -> None:
