@@ -116,7 +116,7 @@ class TrainConfig:
     preset: str = "fast"
     model: ModelConfig = field(default_factory=ModelConfig)
     epochs: int = 50  # phase 1
-    phase2_epochs: int = 20
+    phase2_epochs: int = 10  # phase 2 converged within 6 epochs on 40 pick demos (docs/RESULTS.md)
     batch_windows: int = 128  # windows (samples) per batch
     chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
     lr: float = 1e-3

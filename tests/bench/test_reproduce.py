@@ -73,3 +73,28 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     assert "| light | 10 | civil | 1 | 0.50 | 1.00 | 0.50 |" in table
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     assert (tmp_path / "figure.png").stat().st_size > 5000
+
+
+@pytest.fixture(scope="module")
+def ceiling():
+    spec = importlib.util.spec_from_file_location(
+        "policy_ceiling", ROOT / "bench" / "policy_ceiling.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["policy_ceiling"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_ceiling_probe_sees_positions_carried_over_unseen_frames(ceiling) -> None:
+    import torch
+
+    nan = float("nan")
+    markers = torch.tensor(
+        [[1, 2, 3, 4, 5, 6], [nan] * 6, [7, 8, 9, 1, 1, 1], [nan] * 6, [nan] * 6],
+        dtype=torch.float32,
+    )
+    carried = ceiling.carried_forward(markers, [(0, 3), (3, 2)])
+    assert carried[1].tolist() == [1, 2, 3, 4, 5, 6]  # the last reading of its episode
+    assert carried[3].tolist() == [0] * 6  # a new episode starts from zeros
+    assert ceiling.positions_only(carried)[2].tolist() == [7, 8, 9, 0, 0, 0]

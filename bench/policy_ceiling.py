@@ -1,0 +1,170 @@
+"""The policy's ceiling: the policy transformer and action network trained alone on the
+ground-truth marker positions (no images), then run closed loop in the simulator with the
+ground-truth positions as its explicit features.
+
+    python bench/policy_ceiling.py DATA.hdf5 [--epochs 100] [--no-grasp-point]
+                                   [--history 4] [--episodes 10] [--json]
+
+What it answers: with perfect features, how often does the policy succeed? Whatever the
+encoders do, a CIVIL policy cannot do better than this, so it separates "the encoders do
+not localise the block" from "the policy cannot act on where the block is". Training uses
+the same windows, normalisation, losses and optimiser as ``civil-train``'s phase 1; the
+implicit and egocentric features are zero. Runs in-process (SimEnv), not through the
+runtime: it measures the learning problem, not the robot loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import deque
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from civil.sim_robot.annotate import marker_readings, visible
+from civil.sim_robot.env import SimEnv
+from civil.sim_robot.tasks import sample_scenario
+from civil.sim_robot.world import static_camera_pose
+from civil.trainer.config import preset
+from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
+from civil.trainer.model import CivilModel
+
+
+def positions_only(markers: torch.Tensor) -> torch.Tensor:
+    """Normalised marker readings with the rotations zeroed (positions only)."""
+    out = markers.clone()
+    n = out.shape[-1] // 6
+    for i in range(n):
+        out[..., 6 * i + 3 : 6 * i + 6] = 0
+    return out
+
+
+def carried_forward(markers: torch.Tensor, spans: list[tuple[int, int]]) -> torch.Tensor:
+    """Where a marker was not seen (NaN), the last reading of its episode (zeros at first)."""
+    out = markers.clone()
+    for start, length in spans:
+        last = torch.zeros(out.shape[1])
+        for i in range(start, start + length):
+            if torch.isnan(out[i]).any():
+                out[i] = last
+            else:
+                last = out[i]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("data", type=Path)
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--history", type=int, default=4)
+    p.add_argument("--no-grasp-point", action="store_true")
+    p.add_argument("--episodes", type=int, default=10, help="per split (train, test)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    torch.manual_seed(args.seed)
+    frames = load_frames(args.data)
+    if frames.meta.task != "pick":
+        p.error("the ceiling is measured on the pick task (one marked object)")
+    cfg = preset("fast", "civil", history=args.history, grasp_point=not args.no_grasp_point).model
+    cfg = replace(cfg, marker_dim=frames.meta.marker_dim)
+    train_eps, val_eps = split_episodes(len(frames.episodes), 0.1, args.seed)
+    norm = Normalisation.fit(frames, train_eps)
+    model = CivilModel(cfg, with_causal=False)
+    for name in ("state", "action", "marker", "grasp"):
+        getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(norm, f"{name}_mean")))
+        getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(norm, f"{name}_std")))
+    markers = positions_only(
+        carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
+    )
+
+    def loss(rows: np.ndarray) -> torch.Tensor:
+        r = torch.from_numpy(rows)
+        zeros = torch.zeros(*rows.shape, cfg.static_implicit_dim)
+        pred = model.policy(model.normalise_state(frames.state[r]), markers[r], zeros, zeros)
+        target = (frames.actions[r[:, -1]] - model.action_mean) / model.action_std
+        return F.mse_loss(pred, target)
+
+    opt = torch.optim.AdamW(model.policy.parameters(), lr=1e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, args.epochs // 3), gamma=0.5)
+    train_rows = windows(frames, train_eps, cfg.history)
+    val_rows = windows(frames, val_eps, cfg.history)
+    rng = np.random.default_rng(args.seed)
+    t0 = time.perf_counter()
+    for _ in range(args.epochs):
+        model.train()
+        for b in np.array_split(rng.permutation(len(train_rows)), max(1, len(train_rows) // 128)):
+            opt.zero_grad(set_to_none=True)
+            loss(train_rows[b]).backward()
+            opt.step()
+        sched.step()
+    model.eval()
+    with torch.no_grad():
+        fit = {"train_action_mse": float(loss(train_rows)), "val_action_mse": float(loss(val_rows))}
+    train_s = time.perf_counter() - t0
+
+    env = SimEnv(render=True)
+    camera = static_camera_pose()
+    results: dict[str, float] = {}
+    try:
+        for split in ("train", "test"):
+            ok = 0
+            for seed in range(args.episodes):
+                scenario = sample_scenario("pick", split, seed)
+                obs = env.reset(scenario)
+                block = env.world.objects[scenario.target]
+                window: deque = deque(maxlen=cfg.window)
+                closed = False
+                explicit = torch.zeros(1, cfg.marker_dim)
+                for _ in range(200):
+                    b = marker_readings(
+                        [env.world.object_pose(scenario.target)],
+                        visible(obs.static_seg, [block]),
+                        camera,
+                    )
+                    if not np.isnan(b).any():
+                        explicit = positions_only(
+                            (torch.from_numpy(b)[None] - model.marker_mean) / model.marker_std
+                        )
+                    zeros = torch.zeros(1, cfg.static_implicit_dim)
+                    step = (torch.from_numpy(obs.state)[None], explicit, zeros, zeros)
+                    window.extend([step] * (cfg.window if not window else 1))
+                    cols = [torch.stack([w[i] for w in window], 1) for i in range(4)]
+                    with torch.no_grad():
+                        a = model.act(*cols)[0].numpy()
+                    closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
+                    env.step(np.append(a[:7], float(closed)))
+                    obs = env.observe()
+                    if env.success() or env.failed:
+                        break
+                ok += env.success()
+            results[f"{split}_success_rate"] = ok / args.episodes
+    finally:
+        env.close()
+    out = {
+        "data": str(args.data),
+        "epochs": args.epochs,
+        "history": args.history,
+        "grasp_point": cfg.grasp_point,
+        "episodes_per_split": args.episodes,
+        **fit,
+        **results,
+        "train_seconds": train_s,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print("| metric | value |\n| --- | ---: |")
+        for k, v in out.items():
+            print(f"| {k} | {v:.4f} |" if isinstance(v, float) else f"| {k} | {v} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
