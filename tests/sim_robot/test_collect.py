@@ -43,10 +43,11 @@ def test_noise_perturbs_joints_only_within_the_expert_cap_and_is_seeded() -> Non
 
 
 def test_noise_has_the_stated_spread_and_drifts_over_steps() -> None:
-    noise = ActionNoise(ACTION_NOISE, seed=3)
+    std = 0.15  # rad/s
+    noise = ActionNoise(std, seed=3)
     u = np.append(np.full(7, 1e-3), 0.0)  # a slow motion: the cap never clips the noise
     d = np.array([noise(u, FAR)[:7] - u[:7] for _ in range(20000)])
-    assert np.std(d) == pytest.approx(ACTION_NOISE, rel=0.08)
+    assert np.std(d) == pytest.approx(std, rel=0.08)
     lag1 = np.mean([np.corrcoef(d[:-1, j], d[1:, j])[0, 1] for j in range(7)])
     assert lag1 == pytest.approx(noise.rho, abs=0.05)
 
@@ -74,4 +75,4 @@ def test_collected_demonstrations_record_the_noise(tiny_pick_dataset: Path) -> N
         demos = list(f["data"].values())
         assert demos and all(g.attrs["action_noise"] == ACTION_NOISE for g in demos)
         cap = FRANKA.dq_max * JOINT_SPEED_CAP
-        assert all(np.abs(g["actions"][:, :7]).max() <= cap + 1e-6 for g in demos)
+        assert all(np.all(np.abs(g["actions"][:, :7]) <= cap + 1e-6) for g in demos)
