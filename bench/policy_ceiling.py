@@ -77,9 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     train_eps, val_eps = split_episodes(len(frames.episodes), 0.1, args.seed)
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=False)
-    for name in ("state", "action", "marker", "grasp"):
-        getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(norm, f"{name}_mean")))
-        getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(norm, f"{name}_std")))
+    norm.load_into(model)
     markers = positions_only(
         carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
     )

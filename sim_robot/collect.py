@@ -76,6 +76,7 @@ class ActionNoise:
         self.rho = correlation
         self.rng = np.random.default_rng(seed)
         self.value = np.zeros(N_JOINTS)
+        self.cap = FRANKA.dq_max * JOINT_SPEED_CAP  # the expert's own cap
 
     def __call__(self, action: np.ndarray, distance: float) -> np.ndarray:
         """The action to execute for the expert's ``action`` (which is what gets recorded),
@@ -87,9 +88,8 @@ class ActionNoise:
         if self.std == 0 or not np.any(action[:N_JOINTS]):
             return action
         out = action.copy()
-        cap = FRANKA.dq_max * JOINT_SPEED_CAP
         fade = min(1.0, distance / NOISE_FADE_M)
-        out[:N_JOINTS] = np.clip(action[:N_JOINTS] + fade * self.value, -cap, cap)
+        out[:N_JOINTS] = np.clip(action[:N_JOINTS] + fade * self.value, -self.cap, self.cap)
         return out
 
 
@@ -303,6 +303,22 @@ def collect(
         report.wanted = max(0, config.episodes - have_demos)
         want_play = max(0, config.play - have_play)
         interrupted = False
+
+        def record(scenario: Scenario, index: int, demo: bool) -> tuple[Episode, bool]:
+            """One episode of the expert, its attributes set (how it was made)."""
+            episode, ok = run_episode(
+                env,
+                scenario,
+                annotator,
+                box_order,
+                config.max_steps,
+                record_actions=demo,
+                noise=ActionNoise(config.action_noise, seed=index),
+            )
+            episode.attrs["source_index"] = index
+            episode.attrs["action_noise"] = config.action_noise
+            return episode, ok
+
         try:
             with tqdm(
                 total=report.wanted,
@@ -318,21 +334,11 @@ def collect(
                         log.warning("scenario file exhausted after %d episodes", report.demos)
                         break
                     report.attempts += 1
-                    episode, ok = run_episode(
-                        env,
-                        scenario,
-                        annotator,
-                        box_order,
-                        config.max_steps,
-                        record_actions=True,
-                        noise=ActionNoise(config.action_noise, seed=index),
-                    )
+                    episode, ok = record(scenario, index, demo=True)
                     if not ok:
                         report.failures += 1
                         log.info("expert failed on %s scenario %d; skipped", scenario.task, index)
                         continue
-                    episode.attrs["source_index"] = index
-                    episode.attrs["action_noise"] = config.action_noise
                     writer.add(episode)
                     report.demos += 1
                     report.steps += len(episode)
@@ -344,17 +350,7 @@ def collect(
                 index = play_start
                 while report.play < want_play:
                     scenario = sample_scenario(config.task, "test", index)
-                    episode, _ = run_episode(
-                        env,
-                        scenario,
-                        annotator,
-                        box_order,
-                        config.max_steps,
-                        record_actions=False,
-                        noise=ActionNoise(config.action_noise, seed=index),
-                    )
-                    episode.attrs["source_index"] = index
-                    episode.attrs["action_noise"] = config.action_noise
+                    episode, _ = record(scenario, index, demo=False)
                     index += 1
                     writer.add(episode, play=True)
                     report.play += 1

@@ -101,7 +101,7 @@ class ScriptedExpert:
         err = goal - pos
         self.distance = float(np.linalg.norm(err))
         yaw_err = _wrap(wp.yaw - yaw)
-        reached = np.linalg.norm(err) < REACHED_M and abs(yaw_err) < REACHED_RAD
+        reached = self.distance < REACHED_M and abs(yaw_err) < REACHED_RAD
         self._steps_on += 1
         if (reached or self._steps_on > wp.max_steps) and not self.done:
             self._waited += 1
@@ -109,7 +109,7 @@ class ScriptedExpert:
                 self.index += 1
                 self._steps_on = self._waited = 0
         step = CART_SPEED * self.dt
-        dist = float(np.linalg.norm(err))
+        dist = self.distance
         carrot = pos + (err if dist <= step else err * (step / dist))
         carrot_yaw = yaw + float(np.clip(yaw_err, -YAW_SPEED * self.dt, YAW_SPEED * self.dt))
         q, _, _ = self.world.joint_state()

@@ -152,6 +152,14 @@ class Normalisation:
             grasp_std=np.maximum(grasp.std(0), MIN_STD),
         )
 
+    NAMES = ("state", "action", "marker", "grasp")
+
+    def load_into(self, model: torch.nn.Module) -> None:
+        """Copy the statistics into a model's ``<name>_mean`` / ``<name>_std`` buffers."""
+        for name in self.NAMES:
+            getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(self, f"{name}_mean")))
+            getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(self, f"{name}_std")))
+
 
 def windows(frames: Frames, episodes: list[int], history: int) -> np.ndarray:
     """(W, k+1) frame indices of every window ending in the given demonstrations."""

@@ -259,9 +259,7 @@ def train(
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=sw.phase2)
-    for name in ("state", "action", "marker", "grasp"):
-        getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(norm, f"{name}_mean")))
-        getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(norm, f"{name}_std")))
+    norm.load_into(model)
     if init_weights is not None:
         if cfg.encoder != "resnet18":
             raise TrainingError("--init-weights needs the resnet18 encoder (the paper preset)")
