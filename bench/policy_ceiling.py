@@ -31,7 +31,7 @@ from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
-from civil.trainer.config import preset
+from civil.trainer.config import ACTION_SPACES, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
 from civil.trainer.model import CivilModel
 
@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=100)
     p.add_argument("--history", type=int, default=4)
     p.add_argument("--no-grasp-point", action="store_true")
+    p.add_argument("--action-space", choices=ACTION_SPACES, default="joint")
+    p.add_argument("--relative-markers", action="store_true")
     p.add_argument("--episodes", type=int, default=10, help="per split (train, test)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
@@ -72,8 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     frames = load_frames(args.data)
     if frames.meta.task != "pick":
         p.error("the ceiling is measured on the pick task (one marked object)")
-    cfg = preset("fast", "civil", history=args.history, grasp_point=not args.no_grasp_point).model
-    cfg = replace(cfg, marker_dim=frames.meta.marker_dim)
+    cfg = preset(
+        "fast",
+        "civil",
+        history=args.history,
+        grasp_point=not args.no_grasp_point,
+        action_space=args.action_space,
+    ).model
+    cfg = replace(cfg, marker_dim=frames.meta.marker_dim, relative_markers=args.relative_markers)
     train_eps, val_eps = split_episodes(len(frames.episodes), 0.1, args.seed)
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=False)
@@ -85,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     def loss(rows: np.ndarray) -> torch.Tensor:
         r = torch.from_numpy(rows)
         zeros = torch.zeros(*rows.shape, cfg.static_implicit_dim)
-        pred = model.policy(model.normalise_state(frames.state[r]), markers[r], zeros, zeros)
-        target = (frames.actions[r[:, -1]] - model.action_mean) / model.action_std
+        pred = model.policy_forward(frames.state[r], markers[r], zeros, zeros)
+        last = torch.from_numpy(rows[:, -1])
+        target = model.policy_target(frames.state[last], frames.actions[last])
         return F.mse_loss(pred, target)
 
     opt = torch.optim.AdamW(model.policy.parameters(), lr=1e-3, weight_decay=1e-4)
@@ -150,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         "epochs": args.epochs,
         "history": args.history,
         "grasp_point": cfg.grasp_point,
+        "action_space": cfg.action_space,
+        "relative_markers": cfg.relative_markers,
         "episodes_per_split": args.episodes,
         **fit,
         **results,

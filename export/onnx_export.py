@@ -163,9 +163,13 @@ def common_meta(ck: Checkpoint, int8: bool) -> dict[str, Any]:
                 "marker_std",
                 "grasp_mean",
                 "grasp_std",
+                "twist_mean",
+                "twist_std",
             )
         },
         "grasp_point": cfg.grasp_point,
+        "action_space": cfg.action_space,
+        "relative_markers": cfg.relative_markers,
         "franka_limits": FRANKA.to_json(),
         "state_names": [f"q{i}" for i in range(1, 8)] + ["gripper_width"],
         "action_names": [f"dq{i}" for i in range(1, 8)] + ["gripper"],

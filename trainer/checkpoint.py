@@ -20,7 +20,7 @@ from civil.trainer.config import TrainConfig
 from civil.trainer.model import CivilModel
 
 CHECKPOINT_FORMAT = "civil-checkpoint"
-CHECKPOINT_VERSION = 2  # 2: learnt spatial-softmax temperatures, grasp-point statistics
+CHECKPOINT_VERSION = 3  # 2: spatial-softmax temperatures, grasp statistics; 3: twist, camera pose
 
 
 class CheckpointError(ValueError):

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from civil.sim_robot.dataset import DatasetError
-from civil.trainer.config import METHODS, PRESETS, preset
+from civil.trainer.config import ACTION_SPACES, METHODS, PRESETS, preset
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--init-weights", type=Path, help="a torchvision ResNet-18 state_dict file (paper preset)"
     )
+    p.add_argument(
+        "--action-space",
+        choices=ACTION_SPACES,
+        help="what the action network predicts (default: the preset's, cartesian)",
+    )
+    p.add_argument(
+        "--absolute-markers",
+        action="store_true",
+        help="the explicit token sees phi_explicit only, not the markers relative to the hand",
+    )
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--no-progress", action="store_true")
@@ -67,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
             overrides["play"] = args.demos if args.play is None else args.play
         elif args.play is not None:
             raise ValueError("--play goes with --demos")
+        if args.action_space is not None:
+            overrides["action_space"] = args.action_space
+        if args.absolute_markers:
+            overrides["relative_markers"] = False
         base = preset(args.preset, args.method)
         if args.epochs is not None:
             overrides["epochs"] = args.epochs

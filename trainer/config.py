@@ -13,6 +13,7 @@ from typing import Any
 METHODS = ("civil", "bc", "explicit", "implicit")
 ENCODERS = ("small_cnn", "resnet18")
 PRESETS = ("fast", "paper")
+ACTION_SPACES = ("joint", "cartesian")
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -67,6 +68,13 @@ class ModelConfig:
     cnn_strides: tuple[int, ...] = (2, 1, 2, 1)  # keypoint maps at 1/4 of the input size
     keypoints: int = 32  # spatial-softmax keypoints of the small CNN
     grasp_point: bool = True  # the state token also sees the grasp point (forward kinematics)
+    # What the action network predicts: joint velocities, or the grasp point's twist (the
+    # paper's simulation actions) turned into joint velocities by resolved-rate control
+    # inside the model. Either way the model outputs 7 joint velocities and the gripper.
+    action_space: str = "cartesian"
+    # The explicit token also sees each marked object's position relative to the grasp
+    # point, in the robot's frame (through the static camera's pose).
+    relative_markers: bool = True
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -89,6 +97,14 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.cnn_strides must be 1 or 2 per layer of cnn_channels, got {self.cnn_strides}"
             )
+        if self.action_space not in ACTION_SPACES:
+            raise ValueError(
+                f"ModelConfig.action_space must be one of {ACTION_SPACES}, got {self.action_space!r}"
+            )
+        if self.relative_markers and self.marker_dim % 6:
+            raise ValueError(
+                f"ModelConfig.relative_markers needs 6 numbers per marker, marker_dim is {self.marker_dim}"
+            )
         if self.history < 0:
             raise ValueError(f"ModelConfig.history must be >= 0, got {self.history}")
         if not 0 <= self.dropout < 1:
@@ -97,6 +113,23 @@ class ModelConfig:
     @property
     def window(self) -> int:
         return self.history + 1
+
+    @property
+    def markers(self) -> int:
+        return self.marker_dim // 6
+
+    @property
+    def state_token_dim(self) -> int:
+        return self.state_dim + (3 if self.grasp_point else 0)
+
+    @property
+    def explicit_token_dim(self) -> int:
+        return self.marker_dim + (3 * self.markers if self.relative_markers else 0)
+
+    @property
+    def policy_out_dim(self) -> int:
+        """What the action network predicts: the action, or a twist (6) and the gripper."""
+        return 7 if self.action_space == "cartesian" else self.action_dim
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

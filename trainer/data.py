@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from civil.sim_robot.dataset import Dataset, DatasetError, DatasetMeta, expected_shapes
-from civil.trainer.kinematics import GraspPoint
+from civil.trainer.kinematics import FrankaKinematics
 
 MIN_STD = 1e-3
 
@@ -127,6 +127,9 @@ class Normalisation:
     marker_std: np.ndarray
     grasp_mean: np.ndarray  # of the grasp point from the joint positions (forward kinematics)
     grasp_std: np.ndarray
+    twist_mean: np.ndarray  # of the grasp point's twist, J(q) dq, under the actions
+    twist_std: np.ndarray
+    base_from_static: np.ndarray  # 4x4, the static camera's pose in the robot's frame
 
     @classmethod
     def fit(cls, frames: Frames, episodes: list[int]) -> Normalisation:
@@ -137,8 +140,14 @@ class Normalisation:
         state = frames.state[idx].numpy()
         actions = frames.actions[idx].numpy()
         markers = frames.markers[idx].numpy()
+        kin = FrankaKinematics()
         with torch.no_grad():
-            grasp = GraspPoint()(frames.state[idx, :7]).numpy()
+            grasp = kin(frames.state[idx, :7]).numpy()
+            twist = kin.twist(frames.state[idx, :7], frames.actions[idx, :7]).numpy()
+        pose = frames.meta.cameras["static"].world_from_camera
+        # The simulator's world frame is the robot's base frame; a real robot's static
+        # camera is calibrated in the robot's frame.
+        base_from_static = np.asarray(pose if pose is not None else np.eye(4), np.float32)
         seen = ~np.isnan(markers).any(axis=1)
         m = markers[seen] if seen.any() else np.zeros((1, markers.shape[1]), np.float32)
         return cls(
@@ -150,15 +159,19 @@ class Normalisation:
             marker_std=np.maximum(m.std(0), MIN_STD),
             grasp_mean=grasp.mean(0),
             grasp_std=np.maximum(grasp.std(0), MIN_STD),
+            twist_mean=twist.mean(0),
+            twist_std=np.maximum(twist.std(0), MIN_STD),
+            base_from_static=base_from_static,
         )
 
-    NAMES = ("state", "action", "marker", "grasp")
+    NAMES = ("state", "action", "marker", "grasp", "twist")
 
     def load_into(self, model: torch.nn.Module) -> None:
         """Copy the statistics into a model's ``<name>_mean`` / ``<name>_std`` buffers."""
         for name in self.NAMES:
             getattr(model, f"{name}_mean").copy_(torch.from_numpy(getattr(self, f"{name}_mean")))
             getattr(model, f"{name}_std").copy_(torch.from_numpy(getattr(self, f"{name}_std")))
+        model.base_from_static.copy_(torch.from_numpy(self.base_from_static))
 
 
 def windows(frames: Frames, episodes: list[int], history: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The Franka Panda's forward kinematics in torch: joint positions -> grasp point.
+"""The Franka Panda's kinematics in torch: the grasp point, its Jacobian, resolved rates.
 
 The policy's state token sees where the hand is, not only the joint angles: from 40
 demonstrations a network does not learn the arm's kinematics to the centimetre a grasp
@@ -30,10 +30,16 @@ DH = (
 )
 FLANGE_D = 0.107  # m, joint 7 to the flange
 GRASP_OFFSET = 0.105  # m, flange to the grasp point
+DAMPING = 0.02  # damped least squares: bounds joint speed near singularities
+POSTURE_GAIN = 1.0  # 1/s, the null-space pull toward the demonstrations' posture
 
 
-class GraspPoint(nn.Module):
-    """(..., 7) joint positions (rad) -> (..., 3) grasp point (m) in the robot's base frame."""
+class FrankaKinematics(nn.Module):
+    """Forward kinematics, the grasp point's Jacobian, and resolved-rate control.
+
+    ``forward`` maps (..., 7) joint positions (rad) to the (..., 3) grasp point (m) in the
+    robot's base frame. Everything is batched torch arithmetic, so it exports to ONNX.
+    """
 
     def __init__(self) -> None:
         super().__init__()
@@ -42,16 +48,18 @@ class GraspPoint(nn.Module):
         self.register_buffer("d", dh[:, 1], persistent=False)
         self.register_buffer("cos_alpha", torch.cos(dh[:, 2]), persistent=False)
         self.register_buffer("sin_alpha", torch.sin(dh[:, 2]), persistent=False)
+        self.register_buffer(
+            "tip", torch.tensor([0.0, 0.0, FLANGE_D + GRASP_OFFSET, 1.0]), persistent=False
+        )
 
-    def forward(self, q: torch.Tensor) -> torch.Tensor:
-        shape = q.shape[:-1]
-        q = q.reshape(-1, 7).float()
+    def joint_frames(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, 7) joint positions -> (N, 7, 4, 4): base-from-frame i; joint i turns about
+        frame i's z axis through its origin (Craig's convention)."""
         ct, st = torch.cos(q), torch.sin(q)  # (N, 7)
-        ca, sa = self.cos_alpha, self.sin_alpha
         zero, one = torch.zeros_like(ct), torch.ones_like(ct)
         # Craig: Rx(alpha) Tx(a) Rz(theta) Tz(d), each (N, 7, 4, 4)
         a, d = self.a.expand_as(ct), self.d.expand_as(ct)
-        ca, sa = ca.expand_as(ct), sa.expand_as(ct)
+        ca, sa = self.cos_alpha.expand_as(ct), self.sin_alpha.expand_as(ct)
         rows = (
             (ct, -st, zero, a),
             (st * ca, ct * ca, -sa, -d * sa),
@@ -59,8 +67,73 @@ class GraspPoint(nn.Module):
             (zero, zero, zero, one),
         )
         t = torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
-        pose = t[:, 0]
+        poses = [t[:, 0]]
         for i in range(1, 7):
-            pose = pose @ t[:, i]
-        point = torch.tensor([0.0, 0.0, FLANGE_D + GRASP_OFFSET, 1.0], device=q.device)
-        return (pose @ point)[:, :3].reshape(*shape, 3)
+            poses.append(poses[-1] @ t[:, i])
+        return torch.stack(poses, dim=1)
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        shape = q.shape[:-1]
+        frames = self.joint_frames(q.reshape(-1, 7).float())
+        return (frames[:, 6] @ self.tip)[:, :3].reshape(*shape, 3)
+
+    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, 7) joint positions -> (N, 6, 7): the grasp point's linear velocity (m/s,
+        rows 0-2) and the hand's angular velocity (rad/s, rows 3-5), base frame, per
+        joint velocity."""
+        frames = self.joint_frames(q.float())
+        tip = (frames[:, 6] @ self.tip)[:, :3]  # (N, 3)
+        axes = frames[:, :, :3, 2]  # (N, 7, 3)
+        origins = frames[:, :, :3, 3]
+        linear = torch.cross(axes, tip[:, None, :] - origins, dim=-1)
+        return torch.cat([linear, axes], dim=-1).transpose(1, 2)
+
+    def twist(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
+        """(..., 7) positions and velocities -> (..., 6) grasp-point twist (J dq)."""
+        shape = q.shape[:-1]
+        j = self.jacobian(q.reshape(-1, 7))
+        return (j @ dq.reshape(-1, 7, 1).float()).reshape(*shape, 6)
+
+    def joint_velocities(
+        self,
+        q: torch.Tensor,
+        twist: torch.Tensor,
+        posture: torch.Tensor,
+        gain: float = POSTURE_GAIN,
+        damping: float = DAMPING,
+    ) -> torch.Tensor:
+        """Resolved-rate control: (N, 7) positions and (N, 6) wanted twists -> (N, 7) joint
+        velocities. Damped least squares, dq = n + J^T (J J^T + damping^2 I)^-1 (v - J n),
+        where n = gain (posture - q) pulls the arm toward ``posture`` in the null space of
+        the task (the redundant seventh joint)."""
+        j = self.jacobian(q)
+        n = gain * (posture - q.float())
+        a = j @ j.transpose(1, 2) + damping**2 * torch.eye(6, dtype=j.dtype)
+        rhs = twist.float() - (j @ n[..., None])[..., 0]
+        return n + (j.transpose(1, 2) @ spd_solve(a, rhs)[..., None])[..., 0]
+
+
+def spd_solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(N, n, n) symmetric positive definite, (N, n) -> x with a x = b, by Cholesky.
+
+    Unrolled for the small fixed n, so that the ONNX graph needs no linear-algebra op.
+    """
+    n = a.shape[-1]
+    low = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for k in range(i + 1):
+            s = a[:, i, k] - sum(
+                (low[i][m] * low[k][m] for m in range(k)), torch.zeros_like(b[:, 0])
+            )
+            low[i][k] = torch.sqrt(s) if i == k else s / low[k][k]
+    y: list[torch.Tensor] = []
+    for i in range(n):
+        y.append(
+            (b[:, i] - sum((low[i][m] * y[m] for m in range(i)), torch.zeros_like(b[:, 0])))
+            / low[i][i]
+        )
+    x: list[torch.Tensor] = [torch.zeros_like(b[:, 0])] * n
+    for i in reversed(range(n)):
+        s = y[i] - sum((low[m][i] * x[m] for m in range(i + 1, n)), torch.zeros_like(b[:, 0]))
+        x[i] = s / low[i][i]
+    return torch.stack(x, dim=-1)

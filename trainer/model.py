@@ -19,7 +19,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from civil.trainer.config import ModelConfig
-from civil.trainer.kinematics import GraspPoint
+from civil.trainer.kinematics import FrankaKinematics
+
+RELATIVE_SCALE_M = 0.1  # relative marker positions enter the policy in tenths of a metre
 
 # ---------------------------------------------------------------- image encoders
 
@@ -213,7 +215,8 @@ class Block(nn.Module):
 class Policy(nn.Module):
     """pi_theta and g_sigma: a window of states and features -> the action for its last step.
 
-    Inputs are normalised; the output is the normalised action (7 joint velocities, gripper).
+    Inputs are normalised; the output is normalised too: the action (7 joint velocities,
+    gripper) or, in the cartesian action space, the grasp point's twist and the gripper.
     """
 
     TOKENS = 4  # state, explicit, static implicit, ego
@@ -222,8 +225,8 @@ class Policy(nn.Module):
         super().__init__()
         d = cfg.token_dim
         self.window = cfg.window
-        self.embed_state = nn.Linear(cfg.state_dim + (3 if cfg.grasp_point else 0), d)
-        self.embed_explicit = nn.Linear(cfg.marker_dim, d)
+        self.embed_state = nn.Linear(cfg.state_token_dim, d)
+        self.embed_explicit = nn.Linear(cfg.explicit_token_dim, d)
         self.embed_static = nn.Linear(cfg.static_implicit_dim, d)
         self.embed_ego = nn.Linear(cfg.ego_dim, d)
         self.token_type = nn.Parameter(torch.zeros(self.TOKENS, d))
@@ -239,7 +242,7 @@ class Policy(nn.Module):
         self.ln = nn.LayerNorm(d)
         h = cfg.action_hidden
         self.action = nn.Sequential(
-            nn.Linear(d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.action_dim)
+            nn.Linear(d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.policy_out_dim)
         )
 
     def forward(
@@ -286,11 +289,14 @@ class Encoders(nn.Module):
 
 class CivilModel(nn.Module):
     """f_psi (``encoders``), c_lambda (``causal``), and the policy, with the normalisation
-    statistics of states, actions and markers as buffers.
+    statistics of states, actions, twists, markers and grasp points as buffers.
 
     The marker network h is the identity (as in the paper): phi_explicit is compared with
     the normalised marker readings directly. With ``cfg.grasp_point`` the state token gets
-    the grasp point computed from the joint positions by the Franka's forward kinematics.
+    the grasp point computed from the joint positions by the Franka's forward kinematics;
+    with ``cfg.relative_markers`` the explicit token gets each marker's position relative
+    to it; with the cartesian action space the policy predicts the grasp point's twist and
+    resolved-rate control inside the model turns it into joint velocities.
     """
 
     def __init__(self, cfg: ModelConfig, with_causal: bool) -> None:
@@ -299,15 +305,18 @@ class CivilModel(nn.Module):
         self.encoders = Encoders(cfg)
         self.causal = Encoders(cfg) if with_causal else None
         self.policy = Policy(cfg)
-        self.kinematics = GraspPoint() if cfg.grasp_point else None
+        self.kinematics = FrankaKinematics()
         for name, dim in (
             ("state", cfg.state_dim),
             ("action", cfg.action_dim),
             ("marker", cfg.marker_dim),
             ("grasp", 3),
+            ("twist", 6),
         ):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
+        # The static camera's pose in the robot's frame (for relative_markers).
+        self.register_buffer("base_from_static", torch.eye(4))
 
     def run_encoders(self) -> Encoders:
         """The encoders the robot runs: the causal ones where the method trains them."""
@@ -317,18 +326,56 @@ class CivilModel(nn.Module):
         """Raw states (..., 8) -> the state token's normalised input (the joint positions
         and gripper width, and the grasp point where the config asks for it)."""
         out = (x - self.state_mean) / self.state_std
-        if self.kinematics is None:
+        if not self.cfg.grasp_point:
             return out
         grasp = (self.kinematics(x[..., :7]) - self.grasp_mean) / self.grasp_std
         return torch.cat([out, grasp], dim=-1)
 
-    def denormalise_action(self, a: torch.Tensor) -> torch.Tensor:
-        return a * self.action_std + self.action_mean
+    def explicit_input(self, explicit: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """phi_explicit (..., d_b) and raw states (..., 8) -> the explicit token's input:
+        phi_explicit, and with ``relative_markers`` each marker's position minus the grasp
+        point (robot frame, in units of RELATIVE_SCALE_M)."""
+        if not self.cfg.relative_markers:
+            return explicit
+        b = explicit.float() * self.marker_std + self.marker_mean
+        grasp = self.kinematics(state[..., :7])
+        rot, shift = self.base_from_static[:3, :3], self.base_from_static[:3, 3]
+        rel = [
+            (b[..., 6 * i : 6 * i + 3] @ rot.T + shift - grasp) / RELATIVE_SCALE_M
+            for i in range(self.cfg.markers)
+        ]
+        return torch.cat([explicit, *rel], dim=-1)
+
+    def policy_forward(
+        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> torch.Tensor:
+        """Raw state window (B, T, 8) and features -> the policy's normalised output."""
+        return self.policy(
+            self.normalise_state(state), self.explicit_input(explicit, state), static, ego
+        )
+
+    def policy_target(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Raw states and actions (B, 8) -> what ``policy_forward`` is trained to give."""
+        if self.cfg.action_space == "joint":
+            return (action - self.action_mean) / self.action_std
+        twist = self.kinematics.twist(state[..., :7], action[..., :7])
+        return torch.cat(
+            [
+                (twist - self.twist_mean) / self.twist_std,
+                (action[..., 7:] - self.action_mean[7:]) / self.action_std[7:],
+            ],
+            dim=-1,
+        )
 
     def act(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
         """Raw state window (B, T, 8) and features -> raw action (B, 8): what gets exported."""
-        return self.denormalise_action(
-            self.policy(self.normalise_state(state), explicit, static, ego)
-        )
+        out = self.policy_forward(state, explicit, static, ego)
+        if self.cfg.action_space == "joint":
+            return out * self.action_std + self.action_mean
+        twist = out[:, :6] * self.twist_std + self.twist_mean
+        q = state[:, -1, :7]
+        dq = self.kinematics.joint_velocities(q, twist, self.state_mean[:7].expand_as(q))
+        gripper = out[:, 6:] * self.action_std[7:] + self.action_mean[7:]
+        return torch.cat([dq, gripper], dim=-1)

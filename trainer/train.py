@@ -121,8 +121,9 @@ class Phase1(nn.Module):
         explicit, implicit, ego_f = m.encoders(static, ego)  # (F_b, *)
         w = torch.from_numpy(batch.windows)
         state = frames.state[torch.from_numpy(batch.frames)][w]  # (B, T, 8)
-        pred = m.policy(m.normalise_state(state), explicit[w], implicit[w], ego_f[w])
-        target = (frames.actions[torch.from_numpy(batch.targets)] - m.action_mean) / m.action_std
+        pred = m.policy_forward(state, explicit[w], implicit[w], ego_f[w])
+        last = torch.from_numpy(batch.targets)
+        target = m.policy_target(frames.state[last], frames.actions[last])
         l_policy = F.mse_loss(pred.float(), target)
         l_explicit = explicit_loss(m, explicit, frames.markers[torch.from_numpy(batch.frames)])
         return l_policy, l_explicit if self.marker_loss else l_explicit.detach() * 0
@@ -210,7 +211,8 @@ def validate(
     use_mask: bool,
     bf16: bool,
 ) -> float:
-    """Action MSE (normalised units) on whole validation episodes."""
+    """Action MSE (normalised units of what the policy predicts: joint velocities or
+    twists) on whole validation episodes."""
     if not episodes:
         return float("nan")
     model.eval()
@@ -223,12 +225,9 @@ def validate(
             ex, im, eg = encoders(s, e)
         w = torch.from_numpy(batch.windows)
         state = frames.state[torch.from_numpy(batch.frames)][w]
-        pred = model.policy(
-            model.normalise_state(state), ex.float()[w], im.float()[w], eg.float()[w]
-        )
-        target = (
-            frames.actions[torch.from_numpy(batch.targets)] - model.action_mean
-        ) / model.action_std
+        pred = model.policy_forward(state, ex.float()[w], im.float()[w], eg.float()[w])
+        last = torch.from_numpy(batch.targets)
+        target = model.policy_target(frames.state[last], frames.actions[last])
         total += float(F.mse_loss(pred, target, reduction="sum"))
         count += target.numel()
     return total / count

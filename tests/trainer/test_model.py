@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, preset
-from civil.trainer.kinematics import GraspPoint
+from civil.trainer.kinematics import FrankaKinematics
 from civil.trainer.model import CivilModel, Policy, ResNet18
 from civil.trainer.train import explicit_loss, masked
 
@@ -45,7 +45,12 @@ def test_policy_is_block_causal_in_time() -> None:
     cfg = ModelConfig()
     policy = Policy(cfg).eval()
     t = cfg.window
-    dims = (policy.embed_state.in_features, cfg.marker_dim, cfg.static_implicit_dim, cfg.ego_dim)
+    dims = (
+        policy.embed_state.in_features,
+        policy.embed_explicit.in_features,
+        cfg.static_implicit_dim,
+        cfg.ego_dim,
+    )
     args = [torch.randn(1, t, d) for d in dims]
     # The last step's action depends on every step of the window...
     out = policy(*args)
@@ -78,7 +83,7 @@ def test_grasp_point_is_the_simulated_frankas() -> None:
             want.append(link[4])
     finally:
         pb.disconnect(client)
-    got = GraspPoint()(torch.tensor(q, dtype=torch.float32)[None]).numpy()[0]
+    got = FrankaKinematics()(torch.tensor(q, dtype=torch.float32)[None]).numpy()[0]
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
 
 
@@ -90,7 +95,7 @@ def test_state_token_sees_the_grasp_point_only_when_asked() -> None:
     assert without.normalise_state(x).shape == (2, 5, 8)
     np.testing.assert_allclose(
         with_grasp.normalise_state(x)[..., 8:].numpy(),
-        GraspPoint()(x[..., :7]).numpy(),
+        FrankaKinematics()(x[..., :7]).numpy(),
         atol=1e-6,
     )
 
