@@ -1,0 +1,127 @@
+"""Does a pick policy follow the distractor? Where exported models close the gripper on
+test scenarios, and how well their explicit features locate the block there.
+
+    python bench/distractor.py MODEL_DIR [MODEL_DIR ...] [--episodes 30] [--seed 500000] [--json]
+
+On the test split the green block is no longer 10 cm beside the red one (+x in every
+training scene). A policy confused by the correlation closes near the green block, or
+10 cm from the red one, instead of on the red one. Per model it counts where the gripper
+first closed: within 3 cm (horizontally) of the red block, of the green block, of the
+spot the training correlation points to (red + 10 cm in x), elsewhere, or never; and the
+median error of the explicit features' block position against the ground-truth marker
+reading, on the frames where the block is in view.
+
+Runs the exported ONNX models in-process with the simulator (SimEnv), the same
+onnxruntime sessions as the runtime, but not the robot loop: it asks where the policy
+goes, not how the loop runs (that is ``civil-eval``). Same scenarios for every model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from civil.runtime.policy import PolicyRunner
+from civil.sim_robot.annotate import marker_readings, visible
+from civil.sim_robot.env import SimEnv
+from civil.sim_robot.tasks import PICK_OFFSET, sample_scenario
+from civil.sim_robot.world import static_camera_pose
+
+NEAR_M = 0.03
+MAX_STEPS = 200  # 20 s at 10 Hz, the runtime's episode limit
+OUTCOMES = ("red", "green", "red+offset", "elsewhere", "never")
+
+
+def classify(close_xy: np.ndarray | None, red: np.ndarray, green: np.ndarray) -> str:
+    """Where the gripper first closed, by the nearest of the three spots within NEAR_M."""
+    if close_xy is None:
+        return "never"
+    spots = {"red": red, "green": green, "red+offset": red + np.asarray(PICK_OFFSET)}
+    name, dist = min(
+        ((k, float(np.linalg.norm(close_xy - v))) for k, v in spots.items()), key=lambda kv: kv[1]
+    )
+    return name if dist <= NEAR_M else "elsewhere"
+
+
+def rollout(env: SimEnv, runner: PolicyRunner, seed: int) -> dict:
+    scenario = sample_scenario("pick", "test", seed)
+    obs = env.reset(scenario)
+    runner.reset()
+    block = env.world.objects[scenario.target]
+    red = np.asarray(env.world.object_pose("red block")[0][:2])
+    green = np.asarray(env.world.object_pose("green block")[0][:2])
+    camera = static_camera_pose()
+    closed, close_xy, errors = False, None, []
+    for _ in range(MAX_STEPS):
+        static = runner.encode_static(obs.static)
+        truth = marker_readings(
+            [env.world.object_pose(scenario.target)], visible(obs.static_seg, [block]), camera
+        )
+        if not np.isnan(truth).any():
+            errors.append(float(np.linalg.norm(static.markers[:3] - truth[:3])))
+        runner.push(obs.state, static, runner.encode_ego(obs.ego))
+        a = runner.act()
+        was = closed
+        closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
+        if closed and not was and close_xy is None:
+            close_xy = np.asarray(env.world.grasp_pose()[0][:2])
+        env.step(np.append(a[:7], float(closed)))
+        obs = env.observe()
+        if env.success() or env.failed:
+            break
+    return {
+        "seed": seed,
+        "seen": scenario.seen,
+        "success": bool(env.success()),
+        "closed_at": classify(close_xy, red, green),
+        "marker_error_m": float(np.median(errors)) if errors else float("nan"),
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    n = len(rows)
+    out = {f"closed_{k}": sum(r["closed_at"] == k for r in rows) / n for k in OUTCOMES}
+    out["success_rate"] = sum(r["success"] for r in rows) / n
+    errs = [r["marker_error_m"] for r in rows if np.isfinite(r["marker_error_m"])]
+    out["marker_error_mm_median"] = 1000 * float(np.median(errs)) if errs else float("nan")
+    out["episodes"] = n
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("models", type=Path, nargs="+")
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=500000, help="first test-scenario seed")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    runners = {str(m): PolicyRunner(m) for m in args.models}
+    for name, r in runners.items():
+        if r.meta.task != "pick":
+            p.error(f"{name}: a {r.meta.task} model; this measures pick")
+    env = SimEnv(render=True)
+    results = {}
+    try:
+        for name, runner in runners.items():
+            rows = [rollout(env, runner, args.seed + i) for i in range(args.episodes)]
+            results[name] = {"summary": summarise(rows), "episodes": rows}
+    finally:
+        env.close()
+    if args.json:
+        print(json.dumps({k: v["summary"] for k, v in results.items()}))
+        return 0
+    cols = ["success_rate", *(f"closed_{k}" for k in OUTCOMES), "marker_error_mm_median"]
+    print("| model | " + " | ".join(cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    for name, res in results.items():
+        s = res["summary"]
+        print(f"| {name} | " + " | ".join(f"{s[c]:.2f}" for c in cols) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
