@@ -38,7 +38,9 @@ class FrankaKinematics(nn.Module):
     """Forward kinematics, the grasp point's Jacobian, and resolved-rate control.
 
     ``forward`` maps (..., 7) joint positions (rad) to the (..., 3) grasp point (m) in the
-    robot's base frame. Everything is batched torch arithmetic, so it exports to ONNX.
+    robot's base frame. Everything is batched torch arithmetic, so it exports to ONNX, and
+    runs in float32 under bfloat16 autocast too (bfloat16 put the grasp point up to 6 mm
+    off, and the robot runs the float32 graph).
     """
 
     def __init__(self) -> None:
@@ -55,6 +57,10 @@ class FrankaKinematics(nn.Module):
     def joint_frames(self, q: torch.Tensor) -> torch.Tensor:
         """(N, 7) joint positions -> (N, 7, 4, 4): base-from-frame i; joint i turns about
         frame i's z axis through its origin (Craig's convention)."""
+        with torch.autocast(q.device.type, enabled=False):
+            return self._joint_frames(q.float())
+
+    def _joint_frames(self, q: torch.Tensor) -> torch.Tensor:
         ct, st = torch.cos(q), torch.sin(q)  # (N, 7)
         zero, one = torch.zeros_like(ct), torch.ones_like(ct)
         # Craig: Rx(alpha) Tx(a) Rz(theta) Tz(d), each (N, 7, 4, 4)
@@ -74,25 +80,28 @@ class FrankaKinematics(nn.Module):
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
         shape = q.shape[:-1]
-        frames = self.joint_frames(q.reshape(-1, 7).float())
-        return (frames[:, 6] @ self.tip)[:, :3].reshape(*shape, 3)
+        frames = self.joint_frames(q.reshape(-1, 7))
+        with torch.autocast(q.device.type, enabled=False):
+            return (frames[:, 6] @ self.tip)[:, :3].reshape(*shape, 3)
 
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """(N, 7) joint positions -> (N, 6, 7): the grasp point's linear velocity (m/s,
         rows 0-2) and the hand's angular velocity (rad/s, rows 3-5), base frame, per
         joint velocity."""
-        frames = self.joint_frames(q.float())
-        tip = (frames[:, 6] @ self.tip)[:, :3]  # (N, 3)
-        axes = frames[:, :, :3, 2]  # (N, 7, 3)
-        origins = frames[:, :, :3, 3]
-        linear = torch.cross(axes, tip[:, None, :] - origins, dim=-1)
-        return torch.cat([linear, axes], dim=-1).transpose(1, 2)
+        frames = self.joint_frames(q)
+        with torch.autocast(q.device.type, enabled=False):
+            tip = (frames[:, 6] @ self.tip)[:, :3]  # (N, 3)
+            axes = frames[:, :, :3, 2]  # (N, 7, 3)
+            origins = frames[:, :, :3, 3]
+            linear = torch.cross(axes, tip[:, None, :] - origins, dim=-1)
+            return torch.cat([linear, axes], dim=-1).transpose(1, 2)
 
     def twist(self, q: torch.Tensor, dq: torch.Tensor) -> torch.Tensor:
         """(..., 7) positions and velocities -> (..., 6) grasp-point twist (J dq)."""
         shape = q.shape[:-1]
         j = self.jacobian(q.reshape(-1, 7))
-        return (j @ dq.reshape(-1, 7, 1).float()).reshape(*shape, 6)
+        with torch.autocast(q.device.type, enabled=False):
+            return (j @ dq.reshape(-1, 7, 1).float()).reshape(*shape, 6)
 
     def joint_velocities(
         self,
@@ -107,10 +116,11 @@ class FrankaKinematics(nn.Module):
         where n = gain (posture - q) pulls the arm toward ``posture`` in the null space of
         the task (the redundant seventh joint)."""
         j = self.jacobian(q)
-        n = gain * (posture - q.float())
-        a = j @ j.transpose(1, 2) + damping**2 * torch.eye(6, dtype=j.dtype)
-        rhs = twist.float() - (j @ n[..., None])[..., 0]
-        return n + (j.transpose(1, 2) @ spd_solve(a, rhs)[..., None])[..., 0]
+        with torch.autocast(q.device.type, enabled=False):
+            n = gain * (posture.float() - q.float())
+            a = j @ j.transpose(1, 2) + damping**2 * torch.eye(6, dtype=j.dtype)
+            rhs = twist.float() - (j @ n[..., None])[..., 0]
+            return n + (j.transpose(1, 2) @ spd_solve(a, rhs)[..., None])[..., 0]
 
 
 def spd_solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -337,14 +337,15 @@ class CivilModel(nn.Module):
         point (robot frame, in units of RELATIVE_SCALE_M)."""
         if not self.cfg.relative_markers:
             return explicit
-        b = explicit.float() * self.marker_std + self.marker_mean
         grasp = self.kinematics(state[..., :7])
-        rot, shift = self.base_from_static[:3, :3], self.base_from_static[:3, 3]
-        rel = [
-            (b[..., 6 * i : 6 * i + 3] @ rot.T + shift - grasp) / RELATIVE_SCALE_M
-            for i in range(self.cfg.markers)
-        ]
-        return torch.cat([explicit, *rel], dim=-1)
+        with torch.autocast(explicit.device.type, enabled=False):
+            b = explicit.float() * self.marker_std + self.marker_mean
+            rot, shift = self.base_from_static[:3, :3], self.base_from_static[:3, 3]
+            rel = [
+                (b[..., 6 * i : 6 * i + 3] @ rot.T + shift - grasp) / RELATIVE_SCALE_M
+                for i in range(self.cfg.markers)
+            ]
+            return torch.cat([explicit.float(), *rel], dim=-1)
 
     def policy_forward(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor

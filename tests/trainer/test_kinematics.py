@@ -140,3 +140,15 @@ def test_relative_markers_are_the_block_seen_from_the_hand(relative: bool) -> No
     want = (block - model.kinematics(HOME[None])[0]) / RELATIVE_SCALE_M
     assert out.shape == (1, 9)
     np.testing.assert_allclose(out[0, 6:].numpy(), want.numpy(), atol=1e-5)
+
+
+def test_kinematics_stay_float32_under_bfloat16_autocast() -> None:
+    kin = FrankaKinematics()
+    q = _tabletop_configs(50, 7)
+    dq = torch.randn(50, 7, generator=torch.Generator().manual_seed(7))
+    want = kin(q), kin.twist(q, dq)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = kin(q), kin.twist(q, dq)
+    for g, w in zip(got, want, strict=True):
+        assert g.dtype == torch.float32
+        np.testing.assert_allclose(g.numpy(), w.numpy(), atol=1e-6)
