@@ -32,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--epochs", type=int, help="phase-1 epochs (phase 2 scales with it unless given)"
     )
     p.add_argument("--phase2-epochs", type=int)
+    p.add_argument("--batch", type=int, help="windows (phase 1) or frames (phase 2) per batch")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--demos",
@@ -77,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["play"] = args.demos if args.play is None else args.play
         elif args.play is not None:
             raise ValueError("--play goes with --demos")
+        if args.batch is not None:
+            overrides["batch_windows"] = args.batch
         if args.action_space is not None:
             overrides["action_space"] = args.action_space
         if args.absolute_markers:

@@ -150,7 +150,10 @@ class TrainConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     epochs: int = 50  # phase 1
     phase2_epochs: int = 10  # phase 2 converged within 6 epochs on 40 pick demos (docs/RESULTS.md)
-    batch_windows: int = 128  # windows (samples) per batch
+    # Windows (phase 1) or frames (phase 2) per batch. 40 demonstrations are ~1500 frames:
+    # at 128 phase 2 got 24 steps an epoch and its causal encoders missed the block by
+    # 54 mm (median); at 32, 9 mm, in the same time (docs/RESULTS.md).
+    batch_windows: int = 32
     chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
     lr: float = 1e-3
     lr_halving_epochs: int = 20  # halve the learning rate every this many epochs (0: never)

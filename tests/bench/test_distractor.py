@@ -1,5 +1,5 @@
-"""The distractor probe: where a gripper closing counts, and one real rollout of the
-shipped model."""
+"""The diagnostic probes: where a gripper closing counts and one real rollout of the
+shipped model (distractor.py); encoder position errors per split (feature_error.py)."""
 
 from __future__ import annotations
 
@@ -41,3 +41,51 @@ def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None
     assert sum(summary[f"closed_{k}"] for k in distractor.OUTCOMES) == pytest.approx(1.0)
     # The shipped model's explicit features place the block within a few centimetres.
     assert summary["marker_error_mm_median"] < 50
+
+
+@pytest.fixture(scope="module")
+def feature_error():
+    spec = importlib.util.spec_from_file_location(
+        "feature_error", ROOT / "bench" / "feature_error.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["feature_error"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_position_error_is_in_millimetres_over_seen_markers(feature_error) -> None:
+    import torch
+
+    from civil.trainer.config import ModelConfig
+    from civil.trainer.model import CivilModel
+
+    model = CivilModel(ModelConfig(), with_causal=False)
+    model.marker_mean.fill_(0.2)
+    model.marker_std.fill_(0.1)
+    markers = torch.tensor([[0.3, 0.1, 0.9, 0.0, 0.0, 0.0], [float("nan")] * 6])
+    explicit = (markers - 0.2) / 0.1
+    explicit[0, 0] += 0.1  # 1 cm off in x
+    err = feature_error.position_error_mm(explicit, markers, model)
+    np.testing.assert_allclose(err, [10.0], rtol=1e-4)  # the unseen row does not count
+
+
+def test_feature_error_reports_both_encoders_per_split(
+    feature_error, tiny_pick_dataset: Path, tmp_path: Path, capsys
+) -> None:
+    from civil.trainer.checkpoint import save_checkpoint
+    from civil.trainer.config import preset
+    from civil.trainer.train import train
+
+    cfg = preset(
+        "fast", "civil", epochs=1, phase2_epochs=1, static_size=(64, 64), ego_size=(48, 48)
+    )
+    result = train(tiny_pick_dataset, cfg)
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, result.model, cfg, result.meta, result.history)
+    assert feature_error.main([str(ckpt), str(tiny_pick_dataset), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["splits"]
+    assert set(rows) == {"train demos", "val demos", "play"}
+    for row in rows.values():
+        assert row["f_psi_median_mm"] > 0 and row["c_lambda_median_mm"] > 0
+        assert row["l_causal"] >= 0

@@ -1,0 +1,107 @@
+"""How well a checkpoint's encoders locate the marked objects, per kind of frame.
+
+    python bench/feature_error.py MODEL.pt DATA.hdf5 [--json]
+
+For the training demonstrations, the validation demonstrations and the play episodes
+(objects placed from the test distribution, so mostly in regions the demonstrations never
+show), it reports the error of the explicit features' positions against the marker
+readings (median and 90th percentile, mm, camera frame) from the phase-1 encoders f_psi on
+masked images and from the causal encoders c_lambda on unmasked ones (what the robot
+runs), and L_causal, the normalised MSE between the two encoders' features.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from civil.trainer.checkpoint import load_checkpoint
+from civil.trainer.data import Frames, episode_frames, load_frames
+from civil.trainer.model import Encoders
+from civil.trainer.train import masked
+
+
+def features(
+    enc: Encoders, frames: Frames, idx: np.ndarray, use_mask: bool
+) -> tuple[torch.Tensor, ...]:
+    out = []
+    for i in range(0, len(idx), 256):
+        t = torch.from_numpy(idx[i : i + 256])
+        s, e = frames.static[t], frames.ego[t]
+        if use_mask:
+            s, e = masked(s, frames.static_mask[t]), masked(e, frames.ego_mask[t])
+        with torch.no_grad():
+            out.append(enc(s, e))
+    return tuple(torch.cat(parts) for parts in zip(*out, strict=True))
+
+
+def position_error_mm(explicit: torch.Tensor, markers: torch.Tensor, model) -> np.ndarray:
+    """Per seen (frame, marker): the distance (mm) between predicted and read positions."""
+    b = explicit * model.marker_std + model.marker_mean
+    errs = []
+    for i in range(markers.shape[1] // 6):
+        sl = slice(6 * i, 6 * i + 3)
+        seen = ~torch.isnan(markers[:, sl]).any(dim=1)
+        errs.append((b[seen, sl] - markers[seen, sl]).norm(dim=1))
+    return torch.cat(errs).numpy() * 1000
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("data", type=Path)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    ck = load_checkpoint(args.checkpoint)
+    model = ck.model.eval()
+    cfg = ck.config
+    frames = load_frames(args.data, cfg.demos, cfg.play)
+    splits = {
+        "train demos": episode_frames(frames.episodes, ck.meta["train_episodes"]),
+        "val demos": episode_frames(frames.episodes, ck.meta["val_episodes"]),
+        "play": episode_frames(frames.play),
+    }
+    rows = {}
+    for name, idx in splits.items():
+        if len(idx) == 0:
+            continue
+        markers = frames.markers[torch.from_numpy(idx)]
+        phase1 = features(model.encoders, frames, idx, use_mask=cfg.switches.masked_phase1)
+        row = {"frames": len(idx)}
+        runs = [("f_psi", phase1)]
+        if model.causal is not None:
+            causal = features(model.causal, frames, idx, use_mask=False)
+            runs.append(("c_lambda", causal))
+            row["l_causal"] = float(
+                sum(torch.mean((a - b) ** 2) for a, b in zip(phase1, causal, strict=True)) / 3
+            )
+        for enc_name, feats in runs:
+            err = position_error_mm(feats[0], markers, model)
+            row[f"{enc_name}_median_mm"] = float(np.median(err)) if len(err) else float("nan")
+            row[f"{enc_name}_p90_mm"] = float(np.percentile(err, 90)) if len(err) else float("nan")
+        rows[name] = row
+    if args.json:
+        print(json.dumps({"checkpoint": str(args.checkpoint), "splits": rows}))
+        return 0
+    cols = ["frames", *(f"{e}_{s}_mm" for e in ("f_psi", "c_lambda") for s in ("median", "p90"))]
+    cols.append("l_causal")
+    print("| frames of | " + " | ".join(cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    for name, r in rows.items():
+        print(
+            f"| {name} | "
+            + " | ".join(
+                f"{r[c]:.3g}" if isinstance(r.get(c), float) else str(r.get(c, "-")) for c in cols
+            )
+            + " |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
