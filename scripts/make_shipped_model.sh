@@ -10,9 +10,8 @@ work="${1:-runs/shipped}"
 mkdir -p "$work"
 civil-collect --task pick --episodes 40 --play 40 --seed 0 --split train --out "$work/pick.hdf5" --append
 civil-data check "$work/pick.hdf5"
-# 20 phase-2 epochs rather than the preset's 10: the shipped model is the one measured at
-# 0.36 on 50 test scenarios (docs/RESULTS.md); with 10 the same seed measured 0.22.
-civil-train "$work/pick.hdf5" --method civil --preset fast --seed 0 --phase2-epochs 20 --out "$work/civil.pt"
+# The same command as bench/reproduce.py's pick / 40 demonstrations / seed 0 CIVIL run.
+civil-train "$work/pick.hdf5" --method civil --preset fast --demos 40 --seed 0 --out "$work/civil.pt"
 rm -rf "$work/export"
 civil-export "$work/civil.pt" --out "$work/export"
 civil-export --check "$work/export"
