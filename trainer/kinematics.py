@@ -14,6 +14,7 @@ the fingertips, as pybullet_data's panda_grasptarget; Franka's nominal TCP is 0.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import torch
 from torch import nn
@@ -129,21 +130,20 @@ def spd_solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     Unrolled for the small fixed n, so that the ONNX graph needs no linear-algebra op.
     """
     n = a.shape[-1]
-    low = [[None] * n for _ in range(n)]
+    zero = torch.zeros_like(b[:, 0])
+
+    def dot(terms: Iterator[torch.Tensor]) -> torch.Tensor:
+        return sum(terms, zero)
+
+    low: dict[tuple[int, int], torch.Tensor] = {}  # the Cholesky factor L, a = L L^T
     for i in range(n):
         for k in range(i + 1):
-            s = a[:, i, k] - sum(
-                (low[i][m] * low[k][m] for m in range(k)), torch.zeros_like(b[:, 0])
-            )
-            low[i][k] = torch.sqrt(s) if i == k else s / low[k][k]
-    y: list[torch.Tensor] = []
+            s = a[:, i, k] - dot(low[i, m] * low[k, m] for m in range(k))
+            low[i, k] = torch.sqrt(s) if i == k else s / low[k, k]
+    y: list[torch.Tensor] = []  # L y = b
     for i in range(n):
-        y.append(
-            (b[:, i] - sum((low[i][m] * y[m] for m in range(i)), torch.zeros_like(b[:, 0])))
-            / low[i][i]
-        )
-    x: list[torch.Tensor] = [torch.zeros_like(b[:, 0])] * n
+        y.append((b[:, i] - dot(low[i, m] * y[m] for m in range(i))) / low[i, i])
+    x = [zero] * n  # L^T x = y
     for i in reversed(range(n)):
-        s = y[i] - sum((low[m][i] * x[m] for m in range(i + 1, n)), torch.zeros_like(b[:, 0]))
-        x[i] = s / low[i][i]
+        x[i] = (y[i] - dot(low[m, i] * x[m] for m in range(i + 1, n))) / low[i, i]
     return torch.stack(x, dim=-1)

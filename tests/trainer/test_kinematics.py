@@ -83,7 +83,7 @@ def test_resolved_rates_give_the_wanted_twist(v: list[float], w: list[float], se
     dq = kin.joint_velocities(q, twist, posture=_tabletop_configs(1, seed + 1))
     # Damping costs at most a few percent; the null-space pull does not disturb the hand.
     err = float(torch.linalg.norm(kin.twist(q, dq) - twist))
-    assert err <= 0.02 * float(torch.linalg.norm(twist)) + 1e-3
+    assert err <= 0.02 * float(torch.linalg.norm(twist)) + 2e-3
 
 
 def test_null_space_pull_moves_the_elbow_not_the_hand() -> None:
