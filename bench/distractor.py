@@ -6,10 +6,12 @@ test scenarios, and how well their explicit features locate the block there.
 On the test split the green block is no longer 10 cm beside the red one (+x in every
 training scene). A policy confused by the correlation closes near the green block, or
 10 cm from the red one, instead of on the red one. Per model it counts where the gripper
-first closed: within 3 cm (horizontally) of the red block, of the green block, of the
-spot the training correlation points to (red + 10 cm in x), elsewhere, or never; and the
-median error of the explicit features' block position against the ground-truth marker
-reading, on the frames where the block is in view.
+first closed low enough to grasp (grasp point under 6 cm): within 3 cm (horizontally) of
+the red block, of the green block, of the spot the training correlation points to (red +
+10 cm in x), elsewhere, or never; the median distance of that point from the red and the
+green block; and, for methods that supervise the explicit features
+(civil, explicit), their median error against the ground-truth block position on the
+frames where the block is in view.
 
 Runs the exported ONNX models in-process with the simulator (SimEnv), the same
 onnxruntime sessions as the runtime, but not the robot loop: it asks where the policy
@@ -32,6 +34,7 @@ from civil.sim_robot.tasks import PICK_OFFSET, sample_scenario
 from civil.sim_robot.world import static_camera_pose
 
 NEAR_M = 0.03
+GRASP_HEIGHT_M = 0.06  # a close with the grasp point higher than this is not a grasp
 MAX_STEPS = 200  # 20 s at 10 Hz, the runtime's episode limit
 OUTCOMES = ("red", "green", "red+offset", "elsewhere", "never")
 
@@ -47,6 +50,10 @@ def classify(close_xy: np.ndarray | None, red: np.ndarray, green: np.ndarray) ->
     return name if dist <= NEAR_M else "elsewhere"
 
 
+def _dist(a: np.ndarray | None, b: np.ndarray) -> float:
+    return float("nan") if a is None else float(np.linalg.norm(a - b))
+
+
 def rollout(env: SimEnv, runner: PolicyRunner, seed: int) -> dict:
     scenario = sample_scenario("pick", "test", seed)
     obs = env.reset(scenario)
@@ -55,20 +62,22 @@ def rollout(env: SimEnv, runner: PolicyRunner, seed: int) -> dict:
     red = np.asarray(env.world.object_pose("red block")[0][:2])
     green = np.asarray(env.world.object_pose("green block")[0][:2])
     camera = static_camera_pose()
+    supervised = runner.meta.method in ("civil", "explicit")
     closed, close_xy, errors = False, None, []
     for _ in range(MAX_STEPS):
         static = runner.encode_static(obs.static)
         truth = marker_readings(
             [env.world.object_pose(scenario.target)], visible(obs.static_seg, [block]), camera
         )
-        if not np.isnan(truth).any():
+        if supervised and not np.isnan(truth).any():
             errors.append(float(np.linalg.norm(static.markers[:3] - truth[:3])))
         runner.push(obs.state, static, runner.encode_ego(obs.ego))
         a = runner.act()
         was = closed
         closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
-        if closed and not was and close_xy is None:
-            close_xy = np.asarray(env.world.grasp_pose()[0][:2])
+        hand = env.world.grasp_pose()[0]
+        if closed and not was and close_xy is None and hand[2] < GRASP_HEIGHT_M:
+            close_xy = np.asarray(hand[:2])
         env.step(np.append(a[:7], float(closed)))
         obs = env.observe()
         if env.success() or env.failed:
@@ -78,6 +87,8 @@ def rollout(env: SimEnv, runner: PolicyRunner, seed: int) -> dict:
         "seen": scenario.seen,
         "success": bool(env.success()),
         "closed_at": classify(close_xy, red, green),
+        "close_to_red_m": _dist(close_xy, red),
+        "close_to_green_m": _dist(close_xy, green),
         "marker_error_m": float(np.median(errors)) if errors else float("nan"),
     }
 
@@ -86,6 +97,9 @@ def summarise(rows: list[dict]) -> dict:
     n = len(rows)
     out = {f"closed_{k}": sum(r["closed_at"] == k for r in rows) / n for k in OUTCOMES}
     out["success_rate"] = sum(r["success"] for r in rows) / n
+    for k in ("red", "green"):
+        d = [r[f"close_to_{k}_m"] for r in rows if np.isfinite(r[f"close_to_{k}_m"])]
+        out[f"close_to_{k}_mm_median"] = 1000 * float(np.median(d)) if d else float("nan")
     errs = [r["marker_error_m"] for r in rows if np.isfinite(r["marker_error_m"])]
     out["marker_error_mm_median"] = 1000 * float(np.median(errs)) if errs else float("nan")
     out["episodes"] = n
@@ -114,7 +128,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps({k: v["summary"] for k, v in results.items()}))
         return 0
-    cols = ["success_rate", *(f"closed_{k}" for k in OUTCOMES), "marker_error_mm_median"]
+    cols = [
+        "success_rate",
+        *(f"closed_{k}" for k in OUTCOMES),
+        "close_to_red_mm_median",
+        "close_to_green_mm_median",
+        "marker_error_mm_median",
+    ]
     print("| model | " + " | ".join(cols) + " |")
     print("|---|" + "---:|" * len(cols))
     for name, res in results.items():
