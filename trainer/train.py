@@ -273,6 +273,8 @@ def train(
     history = History()
 
     # ---------------- phase 1
+    if model.causal is not None:  # unused until phase 2; DDP must not wait for its grads
+        model.causal.requires_grad_(False)
     phase1 = _wrap(Phase1(model, sw.marker_loss))
     params = list(model.encoders.parameters()) + list(model.policy.parameters())
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
@@ -336,6 +338,7 @@ def train(
     if sw.phase2 and config.phase2_epochs > 0:
         assert model.causal is not None
         model.causal.load_state_dict(model.encoders.state_dict())  # start from f_psi
+        model.causal.requires_grad_(True)
         for p in list(model.encoders.parameters()) + list(model.policy.parameters()):
             p.requires_grad_(False)
         phase2 = _wrap(Phase2(model, sw.marker_loss))
