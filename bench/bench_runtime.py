@@ -6,7 +6,7 @@ paper-size (ResNet-18) model; and onnxruntime against torch eager for the same m
 
 Each model runs ``civil-run --robot sim`` (a real simulated driver over Zenoh, cameras at
 10 Hz, the policy at the model's 10 Hz, Ruckig at 250 Hz) for back-to-back episodes until
-the time is up; the runtime's peak resident memory (VmHWM) is measured in a separate process
+the time is up (then SIGINT: the runtime stops the arm and reports); the runtime's peak resident memory (VmHWM) is measured in a separate process
 that loads the runtime and the model and runs 20 ticks. The engine comparison times one encoder+policy tick on the same inputs in
 onnxruntime and in torch eager mode, interleaved, in this process.
 """
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import tempfile
@@ -57,7 +58,10 @@ def preset_model(work: Path, name: str) -> tuple[Path, Path]:
 
 
 def run_model(model: Path, seconds: float) -> dict[str, float]:
-    episodes = max(1, int(seconds / 20.0) + 1)
+    """``civil-run`` for ``seconds`` of back-to-back episodes: more episodes are asked for
+    than can fit, and at the deadline the run gets SIGINT, on which the runtime stops the
+    arm and prints its summary (``stopped_by`` then names the signal)."""
+    episodes = max(1, int(seconds / 4.0) + 1)  # no episode ends in under 4 s
     cmd = [
         sys.executable,
         "-m",
@@ -71,13 +75,21 @@ def run_model(model: Path, seconds: float) -> dict[str, float]:
         "--json",
     ]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=seconds + 600)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=seconds)
+        ended_by = "episodes"
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+        ended_by = "time"
     wall = time.perf_counter() - t0
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    lines = [line for line in out.splitlines() if line.startswith("{")]
     if not lines:
-        raise RuntimeError(f"civil-run failed: {proc.stderr[-2000:]}")
+        raise RuntimeError(f"civil-run failed: {err[-2000:]}")
     s = json.loads(lines[-1])
     s["wall_s"] = wall
+    s["ended_by"] = ended_by
     return s
 
 
@@ -168,6 +180,8 @@ def main() -> None:
         "episodes",
         "steps",
         "wall_s",
+        "ended_by",
+        "stopped_by",
         "policy_tick_ms_p50",
         "policy_tick_ms_p99",
         "encode_ms_p50",
