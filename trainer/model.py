@@ -322,22 +322,27 @@ class CivilModel(nn.Module):
         """The encoders the robot runs: the causal ones where the method trains them."""
         return self.causal if self.causal is not None else self.encoders
 
-    def normalise_state(self, x: torch.Tensor) -> torch.Tensor:
+    def normalise_state(self, x: torch.Tensor, grasp: torch.Tensor | None = None) -> torch.Tensor:
         """Raw states (..., 8) -> the state token's normalised input (the joint positions
-        and gripper width, and the grasp point where the config asks for it)."""
+        and gripper width, and the grasp point where the config asks for it; ``grasp`` is
+        that point (..., 3) where the caller has it already)."""
         out = (x - self.state_mean) / self.state_std
         if not self.cfg.grasp_point:
             return out
-        grasp = (self.kinematics(x[..., :7]) - self.grasp_mean) / self.grasp_std
-        return torch.cat([out, grasp], dim=-1)
+        if grasp is None:
+            grasp = self.kinematics(x[..., :7])
+        return torch.cat([out, (grasp - self.grasp_mean) / self.grasp_std], dim=-1)
 
-    def explicit_input(self, explicit: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+    def explicit_input(
+        self, explicit: torch.Tensor, state: torch.Tensor, grasp: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """phi_explicit (..., d_b) and raw states (..., 8) -> the explicit token's input:
         phi_explicit, and with ``relative_markers`` each marker's position minus the grasp
         point (robot frame, in units of RELATIVE_SCALE_M)."""
         if not self.cfg.relative_markers:
             return explicit
-        grasp = self.kinematics(state[..., :7])
+        if grasp is None:
+            grasp = self.kinematics(state[..., :7])
         with torch.autocast(explicit.device.type, enabled=False):
             b = explicit.float() * self.marker_std + self.marker_mean
             rot, shift = self.base_from_static[:3, :3], self.base_from_static[:3, 3]
@@ -351,8 +356,12 @@ class CivilModel(nn.Module):
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
         """Raw state window (B, T, 8) and features -> the policy's normalised output."""
+        grasp = self.kinematics(state[..., :7])  # once, for both tokens
         return self.policy(
-            self.normalise_state(state), self.explicit_input(explicit, state), static, ego
+            self.normalise_state(state, grasp),
+            self.explicit_input(explicit, state, grasp),
+            static,
+            ego,
         )
 
     def policy_target(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
