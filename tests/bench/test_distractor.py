@@ -3,24 +3,13 @@ shipped model (distractor.py); encoder position errors per split (feature_error.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def distractor():
-    spec = importlib.util.spec_from_file_location("distractor", ROOT / "bench" / "distractor.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["distractor"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_closing_is_put_on_the_nearest_spot_within_reach(distractor) -> None:
@@ -42,17 +31,6 @@ def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None
     # The shipped model's explicit features place the block within a few centimetres in
     # most episodes (the first of these scenarios is one it fails, 9 cm off).
     assert summary["marker_error_mm_median"] < 50
-
-
-@pytest.fixture(scope="module")
-def feature_error():
-    spec = importlib.util.spec_from_file_location(
-        "feature_error", ROOT / "bench" / "feature_error.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["feature_error"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_position_error_is_in_millimetres_over_seen_markers(feature_error) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -10,15 +9,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "bench" / "reproduce.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["reproduce"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_a_step_runs_once_and_is_skipped_when_its_output_exists(reproduce, tmp_path: Path) -> None:
@@ -73,17 +63,6 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     assert "| light | 10 | civil | 1 | 0.50 | 1.00 | 0.50 |" in table
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     assert (tmp_path / "figure.png").stat().st_size > 5000
-
-
-@pytest.fixture(scope="module")
-def ceiling():
-    spec = importlib.util.spec_from_file_location(
-        "policy_ceiling", ROOT / "bench" / "policy_ceiling.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["policy_ceiling"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_ceiling_probe_sees_positions_carried_over_unseen_frames(ceiling) -> None:

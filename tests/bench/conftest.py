@@ -1,0 +1,40 @@
+"""The bench scripts are files, not a package: each test module loads the ones it tests."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_bench(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def reproduce() -> ModuleType:
+    return load_bench("reproduce")
+
+
+@pytest.fixture(scope="module")
+def ceiling() -> ModuleType:
+    return load_bench("policy_ceiling")
+
+
+@pytest.fixture(scope="module")
+def distractor() -> ModuleType:
+    return load_bench("distractor")
+
+
+@pytest.fixture(scope="module")
+def feature_error() -> ModuleType:
+    return load_bench("feature_error")
