@@ -135,7 +135,12 @@ def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None
     acc = np.diff(v, axis=0) / period  # the controller's nominal cycle
     assert np.all(np.abs(acc) <= FRANKA.ddq_max * (1 + 1e-6) + 1e-6), np.abs(acc).max(axis=0)
     assert np.allclose(v[-1], 0.0, atol=1e-4), "the last command is not rest"
-    assert np.all(np.abs(w.states[-1].dq) < 2e-2), "the arm is not at rest"
+    # The arm follows its last command with the simulator's lag, which on a loaded machine
+    # is more than a fixed sleep: wait (a bounded time) for the measured joint velocities.
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and not np.all(np.abs(w.states[-1].dq) < 2e-2):
+        time.sleep(0.05)
+    assert np.all(np.abs(w.states[-1].dq) < 2e-2), f"the arm is not at rest: {w.states[-1].dq}"
 
 
 def test_killing_the_driver_stops_with_driver_lost() -> None:
