@@ -6,7 +6,10 @@ test distribution in which the correlation is broken and the target can be anywh
 Every scenario records whether its target lies in a region seen in training.
 
 - ``pick``: lift the red block. Train: the block on the left or right of the table, a
-  green block at a fixed offset from it. Test: anywhere, the green block anywhere.
+  green block at a fixed offset from it. Test: anywhere, the green block anywhere. A red
+  ball, anywhere in both splits, shares the target's colour, so that the green block (the
+  only green thing) is the easier cue to where the hand goes in training: colour alone does
+  not find the red block, its shape does.
 - ``light``: press the green button if the light is on, the blue one if it is off. Train:
   a toy block's colour tracks the light, each button on its own side. Test: the toy
   block's colour is random, the buttons anywhere.
@@ -227,13 +230,17 @@ def _block(
     )
 
 
-def _ball(name: str, xy: tuple[float, float]) -> ObjectSpec:
+YELLOW = (0.9, 0.85, 0.1, 1)
+RED = (0.85, 0.1, 0.1, 1)
+
+
+def _ball(name: str, xy: tuple[float, float], rgba: tuple = YELLOW) -> ObjectSpec:
     return ObjectSpec(
         name,
         shape="sphere",
         size=(BLOCK,) * 3,
         position=(xy[0], xy[1], BLOCK / 2),
-        rgba=(0.9, 0.85, 0.1, 1),
+        rgba=rgba,
         category="ball",
     )
 
@@ -295,7 +302,8 @@ class _Placer:
         raise RuntimeError("could not place an object: the table is too crowded")
 
 
-PICK_PROMPTS = ("pick up the red block", "grab the red one", "lift the red cube off the table")
+# A red ball shares the table: the prompts name the block's shape, as a person would.
+PICK_PROMPTS = ("pick up the red block", "grab the red block", "lift the red block off the table")
 LIGHT_PROMPTS = (
     (
         "press the green button if the light is on, the blue button if it is off",
@@ -328,10 +336,10 @@ def _pick(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         red = place.sample()
         green = place.sample()
     objects = (
-        _block("red block", red, (0.85, 0.1, 0.1, 1), rng),
+        _block("red block", red, RED, rng),
         _block("green block", green, (0.1, 0.7, 0.2, 1), rng),
         _block("blue block", place.sample(), (0.1, 0.2, 0.85, 1), rng),
-        _ball("yellow ball", place.sample()),
+        _ball("red ball", place.sample(), RED),
         *_lamp(light_on),
     )
     seen = any(r.contains(red) for r in PICK_SEEN)

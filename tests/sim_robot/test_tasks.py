@@ -53,6 +53,16 @@ def test_pick_distractor_is_correlated_in_train_only() -> None:
     assert any(abs(_pos(s, "red block")[1]) < 0.12 for s in test)  # the middle of the table
 
 
+def test_pick_shares_the_targets_colour_with_a_ball_and_its_prompts_name_the_block() -> None:
+    from civil.sim_robot.collect import packaged_grounder
+
+    ground = packaged_grounder()
+    for split in ("train", "test"):
+        for s in scenario_set("pick", split, 0, 20):
+            assert _rgba(s, "red ball") == _rgba(s, "red block")
+            assert ground(list(s.prompts), s) == ("red block",), s.prompts
+
+
 @pytest.mark.parametrize("task", ["light", "stack"])
 def test_toy_colour_tracks_the_light_in_train_only(task: str) -> None:
     train = scenario_set(task, "train", 0, 40)
