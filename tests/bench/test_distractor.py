@@ -20,6 +20,9 @@ def test_closing_is_put_on_the_nearest_spot_within_reach(distractor) -> None:
     assert classify(np.array([0.45, -0.18]), red, green) == "green"
     assert classify(np.array([0.60, 0.10]), red, green) == "red+offset"  # the training offset
     assert classify(np.array([0.55, 0.10]), red, green) == "elsewhere"  # 5 cm from either
+    ball = np.array([0.40, 0.0])
+    assert classify(np.array([0.41, 0.01]), red, green, ball) == "ball"  # the target's colour
+    assert classify(np.array([0.41, 0.01]), red, green) == "elsewhere"  # a scene without it
 
 
 def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None:
@@ -31,6 +34,44 @@ def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None
     # The shipped model's explicit features place the block within a few centimetres in
     # most episodes (the first of these scenarios is one it fails, 9 cm off).
     assert summary["marker_error_mm_median"] < 50
+
+
+def test_true_explicit_feeds_the_policy_the_blocks_normalised_pose(distractor, monkeypatch):
+    from civil.runtime.policy import PolicyRunner
+    from civil.sim_robot.annotate import marker_readings, visible
+    from civil.sim_robot.env import SimEnv
+    from civil.sim_robot.tasks import sample_scenario
+    from civil.sim_robot.world import static_camera_pose
+
+    class Recording(PolicyRunner):
+        def __init__(self, *a) -> None:
+            super().__init__(*a)
+            self.pushed: list[np.ndarray] = []
+
+        def push(self, state, static, ego) -> None:
+            self.pushed.append(static.explicit)
+            super().push(state, static, ego)
+
+    runner = Recording(ROOT / "runtime" / "models" / "pick")
+    norm = {k: np.asarray(v) for k, v in runner.meta.common["normalisation"].items()}
+    monkeypatch.setattr(distractor, "MAX_STEPS", 3)
+    env = SimEnv(render=True)
+    try:
+        obs = env.reset(sample_scenario("pick", "test", 500000))
+        block = env.world.objects["red block"]
+        truth = marker_readings(
+            [env.world.object_pose("red block")],
+            visible(obs.static_seg, [block]),
+            static_camera_pose(),
+        )
+        encoded = runner.encode_static(obs.static).explicit
+        distractor.rollout(env, runner, 500000, true_explicit=True)
+    finally:
+        env.close()
+    assert not np.isnan(truth).any()  # the block is in view at the start
+    want = (truth - norm["marker_mean"]) / norm["marker_std"]
+    np.testing.assert_allclose(runner.pushed[0], want, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(runner.pushed[0], encoded, atol=1e-3)  # not the encoder's output
 
 
 def test_position_error_is_in_millimetres_over_seen_markers(feature_error) -> None:
