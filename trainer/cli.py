@@ -56,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the explicit token sees phi_explicit only, not the markers relative to the hand",
     )
+    p.add_argument(
+        "--detach-explicit",
+        action="store_true",
+        help="the policy's loss does not train the explicit features (only L_explicit does)",
+    )
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--no-progress", action="store_true")
@@ -84,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["action_space"] = args.action_space
         if args.absolute_markers:
             overrides["relative_markers"] = False
+        if args.detach_explicit:
+            overrides["detach_explicit"] = True
         base = preset(args.preset, args.method)
         if args.epochs is not None:
             overrides["epochs"] = args.epochs

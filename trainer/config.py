@@ -163,6 +163,9 @@ class TrainConfig:
     bf16: bool = True  # bfloat16 autocast on the CPU, channels_last convolutions
     shift_px: int = 2  # random-shift augmentation of the camera images, px (phase 1 and 2)
     threads: int = 0  # torch threads (0: leave torch's default)
+    # The policy reads phi_explicit without shaping it: L_policy's gradient stops at the
+    # explicit features, which only L_explicit trains (False: the paper's joint gradient).
+    detach_explicit: bool = False
     demos: int = 0  # train on the first this many demonstrations (0: all)
     play: int = -1  # and the first this many play episodes (-1: all)
 

@@ -109,10 +109,11 @@ def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
 class Phase1(nn.Module):
     """Encoders + policy; ``forward`` returns (L_policy, L_explicit)."""
 
-    def __init__(self, model: CivilModel, marker_loss: bool) -> None:
+    def __init__(self, model: CivilModel, marker_loss: bool, detach_explicit: bool = False) -> None:
         super().__init__()
         self.model = model
         self.marker_loss = marker_loss
+        self.detach_explicit = detach_explicit
 
     def forward(
         self, static: torch.Tensor, ego: torch.Tensor, batch: Batch, frames: Frames
@@ -121,7 +122,8 @@ class Phase1(nn.Module):
         explicit, implicit, ego_f = m.encoders(static, ego)  # (F_b, *)
         w = torch.from_numpy(batch.windows)
         state = frames.state[torch.from_numpy(batch.frames)][w]  # (B, T, 8)
-        pred = m.policy_forward(state, explicit[w], implicit[w], ego_f[w])
+        to_policy = explicit.detach() if self.detach_explicit else explicit
+        pred = m.policy_forward(state, to_policy[w], implicit[w], ego_f[w])
         last = torch.from_numpy(batch.targets)
         target = m.policy_target(frames.state[last], frames.actions[last])
         l_policy = F.mse_loss(pred.float(), target)
@@ -275,7 +277,7 @@ def train(
     # ---------------- phase 1
     if model.causal is not None:  # unused until phase 2; DDP must not wait for its grads
         model.causal.requires_grad_(False)
-    phase1 = _wrap(Phase1(model, sw.marker_loss))
+    phase1 = _wrap(Phase1(model, sw.marker_loss, config.detach_explicit and sw.marker_loss))
     params = list(model.encoders.parameters()) + list(model.policy.parameters())
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     sched = _schedule(opt, config)

@@ -210,3 +210,27 @@ def test_ddp_with_two_gloo_processes(tiny_pick_dataset: Path, tmp_path: Path) ->
     ck = load_checkpoint(out)
     assert ck.meta["world_size"] == 2 and ck.config.method == "civil"
     assert ck.model.causal is not None
+
+
+@pytest.mark.parametrize("detach", [False, True])
+def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
+    tiny_pick_dataset: Path, detach: bool
+) -> None:
+    from civil.trainer.data import chunked_batches
+    from civil.trainer.model import CivilModel
+    from civil.trainer.train import Phase1
+
+    cfg = tiny("civil")
+    frames = load_frames(tiny_pick_dataset)
+    model = CivilModel(cfg.model, with_causal=False)
+    batch = chunked_batches(frames, [0], cfg.model.history, 16, 16, np.random.default_rng(0))[0]
+    idx = torch.from_numpy(batch.frames)
+    static, ego = frames.static[idx], frames.ego[idx]
+    l_policy, _ = Phase1(model, marker_loss=True, detach_explicit=detach)(
+        static, ego, batch, frames
+    )
+    l_policy.backward()
+    head = model.encoders.static.net.head[-1].weight.grad  # rows: [explicit, implicit]
+    d_b = cfg.model.marker_dim
+    assert head[d_b:].abs().sum() > 0  # the implicit features learn from the policy either way
+    assert (head[:d_b].abs().sum() == 0) == detach
