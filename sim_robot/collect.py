@@ -106,6 +106,9 @@ class CollectConfig:
     control_hz: float = 10.0
     max_steps: int = MAX_STEPS
     action_noise: float = ACTION_NOISE
+    # The masked images y' keep the robot's own body: it is no distractor (its pose is the
+    # state), and a policy learns where its hand is against the objects from seeing both.
+    keep_robot: bool = True
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -140,8 +143,11 @@ class Annotator:
     """Turns a scenario's prompts and markers into the relevant-object set, then annotates
     each frame with marker readings, boxes and masks."""
 
-    def __init__(self, ground: Callable[[list[str], Scenario], tuple[str, ...]]) -> None:
+    def __init__(
+        self, ground: Callable[[list[str], Scenario], tuple[str, ...]], keep_robot: bool = True
+    ) -> None:
         self._ground = ground
+        self.keep_robot = keep_robot
         self._static_pose = static_camera_pose()
 
     def relevant(self, env: SimEnv, scenario: Scenario) -> tuple[str, ...]:
@@ -174,9 +180,15 @@ class Annotator:
             "markers": b,
             "static_boxes": static_boxes,
             "ego_boxes": ego_boxes,
-            "static_mask": mask_from_boxes(obs.static_seg.shape, boxes(obs.static_seg, rel_ids)),
-            "ego_mask": mask_from_boxes(obs.ego_seg.shape, boxes(obs.ego_seg, rel_ids)),
+            "static_mask": self._mask(obs.static_seg, rel_ids, world.robot),
+            "ego_mask": self._mask(obs.ego_seg, rel_ids, world.robot),
         }
+
+    def _mask(self, seg: np.ndarray, rel_ids: list[int], robot: int) -> np.ndarray:
+        mask = mask_from_boxes(seg.shape, boxes(seg, rel_ids))
+        if self.keep_robot:
+            mask[seg == robot] = 1
+        return mask
 
 
 def run_episode(
@@ -293,7 +305,7 @@ def collect(
     demos = _scenario_stream(config, demo_start)
     reference = next(_scenario_stream(config, 0))[1]
     env = SimEnv(control_hz=config.control_hz, render=True)
-    annotator = Annotator(ground)
+    annotator = Annotator(ground, config.keep_robot)
     try:
         env.reset(reference)
         box_order = annotator.relevant(env, reference)
@@ -317,6 +329,7 @@ def collect(
             )
             episode.attrs["source_index"] = index
             episode.attrs["action_noise"] = config.action_noise
+            episode.attrs["robot_in_mask"] = config.keep_robot
             return episode, ok
 
         try:
@@ -403,6 +416,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="std of the perturbation of the executed joint velocities (0: none); "
         "the recorded actions are the expert's own",
     )
+    p.add_argument(
+        "--mask-robot",
+        action="store_true",
+        help="mask the robot out of y' too (default: y' keeps the robot's own body)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -425,6 +443,7 @@ def main(argv: list[str] | None = None) -> int:
             scenarios=args.scenarios,
             append=args.append,
             action_noise=args.action_noise,
+            keep_robot=not args.mask_robot,
             progress=not args.no_progress,
         )
         if config.scenarios is not None:

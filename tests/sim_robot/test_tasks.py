@@ -193,3 +193,28 @@ def test_masks_are_zero_outside_the_boxes_and_markers_see_the_block() -> None:
         assert np.isnan(hidden).all()
     finally:
         e.close()
+
+
+@pytest.mark.parametrize("keep_robot", [True, False])
+def test_masked_images_keep_the_robot_unless_asked_not_to(keep_robot: bool) -> None:
+    from civil.sim_robot.collect import Annotator
+
+    e = SimEnv(render=True)
+    try:
+        s = sample_scenario("pick", "train", 1)
+        obs = e.reset(s)
+        annotator = Annotator(lambda prompts, scenario: ("red block",), keep_robot=keep_robot)
+        rows = annotator.frame(e, obs, s, ("red block",), ("red block",))
+        robot = obs.static_seg == e.world.robot
+        assert robot.sum() > 100  # the arm is in view of the static camera
+        kept = rows["static_mask"][robot].mean()
+        if keep_robot:
+            assert kept == 1.0
+            assert rows["ego_mask"][obs.ego_seg == e.world.robot].min() == 1
+        else:
+            assert kept < 0.05  # only where the block's box overlaps the arm
+        # The other objects stay masked out either way.
+        ball = obs.static_seg == e.world.objects["red ball"]
+        assert ball.any() and rows["static_mask"][ball].max() == 0
+    finally:
+        e.close()
