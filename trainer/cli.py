@@ -58,8 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--detach-explicit",
-        action="store_true",
-        help="the policy's loss does not train the explicit features (only L_explicit does)",
+        action=argparse.BooleanOptionalAction,
+        help="whether the policy's loss stays off the explicit features, which only "
+        "L_explicit then trains (default: the preset's; fast yes, paper no)",
     )
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
@@ -89,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["action_space"] = args.action_space
         if args.absolute_markers:
             overrides["relative_markers"] = False
-        if args.detach_explicit:
-            overrides["detach_explicit"] = True
+        if args.detach_explicit is not None:
+            overrides["detach_explicit"] = args.detach_explicit
         base = preset(args.preset, args.method)
         if args.epochs is not None:
             overrides["epochs"] = args.epochs

@@ -165,7 +165,9 @@ class TrainConfig:
     threads: int = 0  # torch threads (0: leave torch's default)
     # The policy reads phi_explicit without shaping it: L_policy's gradient stops at the
     # explicit features, which only L_explicit trains (False: the paper's joint gradient).
-    detach_explicit: bool = False
+    # With the joint gradient the policy bent them into more implicit features and failed
+    # when given the true block pose; detached, pick rose from 0.54 to 0.76 (RESULTS.md).
+    detach_explicit: bool = True
     demos: int = 0  # train on the first this many demonstrations (0: all)
     play: int = -1  # and the first this many play episodes (-1: all)
 
@@ -226,6 +228,7 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
             weight_decay=0.0,
             val_fraction=0.1,
             shift_px=0,
+            detach_explicit=False,
         )
     else:
         raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")

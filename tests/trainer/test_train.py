@@ -234,3 +234,8 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
     d_b = cfg.model.marker_dim
     assert head[d_b:].abs().sum() > 0  # the implicit features learn from the policy either way
     assert (head[:d_b].abs().sum() == 0) == detach
+
+
+def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
+    assert preset("fast", "civil").detach_explicit
+    assert not preset("paper", "civil").detach_explicit
