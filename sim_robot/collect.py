@@ -106,9 +106,9 @@ class CollectConfig:
     control_hz: float = 10.0
     max_steps: int = MAX_STEPS
     action_noise: float = ACTION_NOISE
-    # The masked images y' keep the robot's own body: it is no distractor (its pose is the
-    # state), and a policy learns where its hand is against the objects from seeing both.
-    keep_robot: bool = True
+    # Whether the masked images y' keep the robot's own body (it is no distractor: its pose
+    # is the state). Off, as in the paper: on pick it measured 0.64 against 0.76 (RESULTS.md).
+    keep_robot: bool = False
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -144,7 +144,7 @@ class Annotator:
     each frame with marker readings, boxes and masks."""
 
     def __init__(
-        self, ground: Callable[[list[str], Scenario], tuple[str, ...]], keep_robot: bool = True
+        self, ground: Callable[[list[str], Scenario], tuple[str, ...]], keep_robot: bool = False
     ) -> None:
         self._ground = ground
         self.keep_robot = keep_robot
@@ -417,9 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the recorded actions are the expert's own",
     )
     p.add_argument(
-        "--mask-robot",
+        "--keep-robot",
         action="store_true",
-        help="mask the robot out of y' too (default: y' keeps the robot's own body)",
+        help="keep the robot's own body in the masked images y' (default: masked out)",
     )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -443,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
             scenarios=args.scenarios,
             append=args.append,
             action_noise=args.action_noise,
-            keep_robot=not args.mask_robot,
+            keep_robot=args.keep_robot,
             progress=not args.no_progress,
         )
         if config.scenarios is not None:
