@@ -166,7 +166,8 @@ class TrainConfig:
     # The policy reads phi_explicit without shaping it: L_policy's gradient stops at the
     # explicit features, which only L_explicit trains (False: the paper's joint gradient).
     # With the joint gradient the policy bent them into more implicit features and failed
-    # when given the true block pose; detached, pick rose from 0.54 to 0.76 (RESULTS.md).
+    # when given the true block pose; detached, pick rose from 0.54 to 0.76 on seed 0 (seed 1:
+    # 0.38, the spread over seeds is large; RESULTS.md).
     detach_explicit: bool = True
     demos: int = 0  # train on the first this many demonstrations (0: all)
     play: int = -1  # and the first this many play episodes (-1: all)
