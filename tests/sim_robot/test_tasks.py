@@ -196,7 +196,7 @@ def test_masks_are_zero_outside_the_boxes_and_markers_see_the_block() -> None:
 
 
 @pytest.mark.parametrize("keep_robot", [True, False])
-def test_masked_images_keep_the_robot_unless_asked_not_to(keep_robot: bool) -> None:
+def test_masked_images_keep_the_robot_only_when_asked(keep_robot: bool) -> None:
     from civil.sim_robot.collect import Annotator
 
     e = SimEnv(render=True)
