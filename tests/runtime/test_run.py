@@ -145,10 +145,22 @@ def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None
 
 def test_killing_the_driver_stops_with_driver_lost() -> None:
     d = start_driver(robot="killme")
-    threading.Timer(4.0, lambda: os.kill(d.proc.pid, signal.SIGKILL)).start()
-    summary = run(_attach(d, SHIPPED_MODEL, episodes=1))
+    w = Watch(d)
+
+    def kill_mid_episode() -> None:
+        # Kill once the runtime has been commanding for about a second, not at a fixed
+        # time: a good policy may finish an episode in under four seconds.
+        deadline = time.monotonic() + 120.0
+        while len(w.commands) < 250 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(d.proc.pid, signal.SIGKILL)
+
+    threading.Thread(target=kill_mid_episode, daemon=True).start()
+    summary = run(_attach(d, SHIPPED_MODEL, episodes=5))
     assert summary.stopped_by in ("driver_lost", "stale_state"), summary.stop_detail
+    assert summary.episodes < 5
     d.proc.wait()
+    w.close()
 
 
 def test_a_video_file_camera_that_ends_stops_the_arm_within_limits(tmp_path: Path) -> None:
@@ -222,12 +234,12 @@ def test_a_model_returning_nan_stops_the_arm_within_limits(tmp_path: Path) -> No
 
 def test_sigterm_stops_the_arm_and_exits_nonzero() -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "civil.runtime.cli", "--robot", "sim", "--episodes", "3", "--json"],
+        [sys.executable, "-m", "civil.runtime.cli", "--robot", "sim", "--episodes", "50", "--json"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(12)
+    time.sleep(12)  # mid-run: 50 episodes take minutes, however good the policy
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 1, err[-2000:]
