@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         if progress is not None:
             progress.close()
         if rank == 0:
-            save_checkpoint(args.out, result.model, config, result.meta, result.history)
+            save_checkpoint(args.out, result.model, result.config, result.meta, result.history)
             plot_history(
                 result.history,
                 args.out.with_suffix(".png"),

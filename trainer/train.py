@@ -169,6 +169,7 @@ class Phase2(nn.Module):
 @dataclass
 class TrainResult:
     model: CivilModel
+    config: TrainConfig  # as trained: marker_dim set from the dataset
     history: dict[str, list[float]]
     meta: dict[str, Any]
     train_episodes: list[int]
@@ -435,7 +436,7 @@ def train(
         "world_size": world,
     }
     return TrainResult(
-        model, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
+        model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
     )
 
 

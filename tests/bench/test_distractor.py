@@ -102,7 +102,7 @@ def test_feature_error_reports_both_encoders_per_split(
     )
     result = train(tiny_pick_dataset, cfg)
     ckpt = tmp_path / "m.pt"
-    save_checkpoint(ckpt, result.model, cfg, result.meta, result.history)
+    save_checkpoint(ckpt, result.model, result.config, result.meta, result.history)
     assert feature_error.main([str(ckpt), str(tiny_pick_dataset), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["splits"]
     assert set(rows) == {"train demos", "val demos", "play"}

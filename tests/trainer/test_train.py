@@ -104,7 +104,7 @@ def test_checkpoint_round_trip_and_refusals(tiny_pick_dataset: Path, tmp_path: P
     cfg = tiny("implicit", epochs=1, phase2=1)
     result = train(tiny_pick_dataset, cfg)
     path = tmp_path / "model.pt"
-    save_checkpoint(path, result.model, cfg, result.meta, result.history)
+    save_checkpoint(path, result.model, result.config, result.meta, result.history)
     ck = load_checkpoint(path)
     assert ck.config == cfg and ck.meta["method"] == "implicit" and len(ck.sha256) == 64
     static = torch.randint(0, 255, (2, 200, 200, 3), dtype=torch.uint8)
@@ -239,3 +239,32 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
     assert preset("fast", "civil").detach_explicit
     assert not preset("paper", "civil").detach_explicit
+
+
+def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path) -> None:
+    """light marks both buttons (d_b = 12, the preset says 6): the checkpoint records the
+    model as trained, so it loads and exports."""
+    from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder
+
+    data = tmp_path / "light.hdf5"
+    collect(
+        CollectConfig(task="light", out=data, episodes=3, play=1, progress=False),
+        packaged_grounder(),
+    )
+    out = tmp_path / "light.pt"
+    argv = ["--method", "civil", "--epochs", "1", "--phase2-epochs", "1", "--no-progress"]
+    r = subprocess.run(
+        [sys.executable, "-m", "civil.trainer", str(data), "--out", str(out), *argv],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    ck = load_checkpoint(out)
+    assert ck.config.model.marker_dim == ck.meta["marker_dim"] == 12
+    exported = subprocess.run(
+        [sys.executable, "-m", "civil.export.cli", str(out), "--out", str(tmp_path / "light")],
+        capture_output=True,
+        text=True,
+    )
+    assert exported.returncode == 0, exported.stderr[-2000:]
+    assert (tmp_path / "light" / "policy.onnx").is_file()
