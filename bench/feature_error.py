@@ -7,7 +7,9 @@ For the training demonstrations, the validation demonstrations and the play epis
 show), it reports the error of the explicit features' positions against the marker
 readings (median and 90th percentile, mm, camera frame) from the phase-1 encoders f_psi on
 masked images and from the causal encoders c_lambda on unmasked ones (what the robot
-runs), and L_causal, the normalised MSE between the two encoders' features.
+runs), and L_causal, the normalised MSE between the two encoders' features. It also gives, per
+split, the R^2 of f_psi's explicit positions against the readings (x y z of each marker,
+camera frame): 1 is exact, 0 no better than the training mean.
 """
 
 from __future__ import annotations
@@ -51,6 +53,19 @@ def position_error_mm(explicit: torch.Tensor, markers: torch.Tensor, model) -> n
     return torch.cat(errs).numpy() * 1000
 
 
+def position_r2(explicit: torch.Tensor, markers: torch.Tensor, model) -> list[float]:
+    """Per marker and axis (x y z), 1 - MSE / variance of the readings, over seen frames."""
+    b = (explicit * model.marker_std + model.marker_mean).numpy()
+    m = markers.numpy()
+    out = []
+    for i in range(m.shape[1] // 6):
+        for d in range(6 * i, 6 * i + 3):
+            seen = ~np.isnan(m[:, d])
+            var = m[seen, d].var()
+            out.append(float(1 - ((b[seen, d] - m[seen, d]) ** 2).mean() / var) if var > 0 else 0.0)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", type=Path)
@@ -80,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             row["l_causal"] = float(
                 sum(torch.mean((a - b) ** 2) for a, b in zip(phase1, causal, strict=True)) / 3
             )
+        row["f_psi_r2_xyz"] = position_r2(phase1[0], markers, model)
         for enc_name, feats in runs:
             err = position_error_mm(feats[0], markers, model)
             row[f"{enc_name}_median_mm"] = float(np.median(err)) if len(err) else float("nan")
@@ -100,6 +116,9 @@ def main(argv: list[str] | None = None) -> int:
             )
             + " |"
         )
+    print("\nR^2 of f_psi's explicit positions (x y z per marker):")
+    for name, r in rows.items():
+        print(f"{name}: " + " ".join(f"{v:.2f}" for v in r["f_psi_r2_xyz"]))
     return 0
 
 

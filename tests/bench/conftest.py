@@ -38,3 +38,8 @@ def distractor() -> ModuleType:
 @pytest.fixture(scope="module")
 def feature_error() -> ModuleType:
     return load_bench("feature_error")
+
+
+@pytest.fixture(scope="module")
+def explicit_probe() -> ModuleType:
+    return load_bench("explicit_probe")

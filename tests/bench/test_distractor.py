@@ -1,5 +1,6 @@
 """The diagnostic probes: where a gripper closing counts and real rollouts of the
-shipped model (distractor.py); encoder position errors per split (feature_error.py)."""
+shipped model (distractor.py); encoder position errors per split (feature_error.py); the
+explicit encoder trained alone (explicit_probe.py)."""
 
 from __future__ import annotations
 
@@ -90,6 +91,23 @@ def test_position_error_is_in_millimetres_over_seen_markers(feature_error) -> No
     np.testing.assert_allclose(err, [10.0], rtol=1e-4)  # the unseen row does not count
 
 
+def test_position_r2_is_one_when_exact_and_zero_at_the_mean(feature_error) -> None:
+    import torch
+
+    from civil.trainer.config import ModelConfig
+    from civil.trainer.model import CivilModel
+
+    model = CivilModel(ModelConfig(), with_causal=False)
+    rng = np.random.default_rng(0)
+    markers = torch.tensor(rng.normal(0.5, 0.1, (50, 6)), dtype=torch.float32)
+    model.marker_mean.copy_(markers.mean(0))
+    model.marker_std.copy_(markers.std(0))
+    exact = (markers - model.marker_mean) / model.marker_std
+    np.testing.assert_allclose(feature_error.position_r2(exact, markers, model), 1.0, atol=1e-5)
+    at_mean = torch.zeros_like(markers)
+    np.testing.assert_allclose(feature_error.position_r2(at_mean, markers, model), 0.0, atol=1e-5)
+
+
 def test_feature_error_reports_both_encoders_per_split(
     feature_error, tiny_pick_dataset: Path, tmp_path: Path, capsys
 ) -> None:
@@ -109,3 +127,17 @@ def test_feature_error_reports_both_encoders_per_split(
     for row in rows.values():
         assert row["f_psi_median_mm"] > 0 and row["c_lambda_median_mm"] > 0
         assert row["l_causal"] >= 0
+        assert len(row["f_psi_r2_xyz"]) == 3 and all(v <= 1.0 for v in row["f_psi_r2_xyz"])
+
+
+def test_explicit_probe_fits_the_training_markers(
+    explicit_probe, tiny_pick_dataset: Path, capsys
+) -> None:
+    argv = [str(tiny_pick_dataset), "--steps", "60", "--demos", "6", "--json"]
+    assert explicit_probe.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["batch"] == "random" and len(out["train_r2"]) == 6
+    # 60 steps of L_explicit alone fit the block's x on the training frames.
+    assert out["train_r2"][0] > 0.5, out
+    assert explicit_probe.main([*argv, "--batch", "chunked"]) == 0
+    assert json.loads(capsys.readouterr().out)["batch"] == "chunked"
