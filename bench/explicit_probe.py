@@ -27,20 +27,17 @@ import torch
 from civil.trainer.config import preset
 from civil.trainer.data import Normalisation, episode_frames, load_frames, split_episodes
 from civil.trainer.model import CivilModel
-from civil.trainer.train import explicit_loss, masked
+from civil.trainer.train import _images, explicit_loss
 
 CHUNK_FRAMES = 19  # 16 windows of history 4
 CHUNKS = 2
 
 
 def r2(model: CivilModel, frames, idx: np.ndarray) -> list[float]:
-    t = torch.from_numpy(idx)
     with torch.no_grad():
-        static = masked(frames.static[t], frames.static_mask[t])
-        ego = masked(frames.ego[t], frames.ego_mask[t])
-        explicit = model.encoders(static, ego)[0]
+        explicit = model.encoders(*_images(frames, idx, use_mask=True))[0]
     pred = (explicit * model.marker_std + model.marker_mean).numpy()
-    b = frames.markers[t].numpy()
+    b = frames.markers[torch.from_numpy(idx)].numpy()
     out = []
     for d in range(b.shape[1]):
         ok = ~np.isnan(b[:, d])
@@ -78,10 +75,8 @@ def main(argv: list[str] | None = None) -> int:
                 a = int(rng.integers(0, max(1, length - CHUNK_FRAMES)))
                 parts.append(np.arange(start + a, start + min(length, a + CHUNK_FRAMES)))
             pick = np.concatenate(parts)
-        t = torch.from_numpy(pick)
-        static = masked(frames.static[t], frames.static_mask[t])
-        ego = masked(frames.ego[t], frames.ego_mask[t])
-        loss = explicit_loss(model, model.encoders(static, ego)[0], frames.markers[t])
+        explicit = model.encoders(*_images(frames, pick, use_mask=True))[0]
+        loss = explicit_loss(model, explicit, frames.markers[torch.from_numpy(pick)])
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -43,6 +43,10 @@ def save_checkpoint(
     meta: dict[str, Any],
     history: dict[str, list[float]],
 ) -> None:
+    if config.model != model.cfg:
+        raise CheckpointError(
+            f"{path}: the config does not describe the model (save the config it was trained with)"
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob = {

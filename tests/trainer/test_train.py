@@ -135,6 +135,11 @@ def test_checkpoint_round_trip_and_refusals(tiny_pick_dataset: Path, tmp_path: P
         load_checkpoint(other)
     with pytest.raises(CheckpointError, match="no such file"):
         load_checkpoint(tmp_path / "missing.pt")
+    # A config that does not describe the model is refused at save time.
+    wrong = replace(cfg, model=replace(cfg.model, marker_dim=12))
+    with pytest.raises(CheckpointError, match="does not describe the model"):
+        save_checkpoint(tmp_path / "wrong.pt", result.model, wrong, result.meta, result.history)
+    assert not (tmp_path / "wrong.pt").exists()
 
 
 def test_civil_train_cli_writes_checkpoint_and_curves(
