@@ -1,0 +1,177 @@
+"""Why light and stack policies fail: the wrong choice, or the right choice done
+imprecisely? Per episode, where the hand went down and what it chose.
+
+    python bench/outcomes.py MODEL_DIR [MODEL_DIR ...] [--split test] [--episodes 20]
+                             [--seed 500000] [--json]
+
+Both tasks are a choice between two marked objects read from the light: light presses the
+green button (light on) or the blue one (off), stack puts the held red block on the blue
+block (on) or the pink one (off). Per episode it records the decisive moment:
+
+- light: the lowest the fingertip went (grasp point below 6 cm), and how far it was then,
+  horizontally, from the target button and from the other one (a press counts within
+  3.5 cm and 4.5 cm high);
+- stack: the first time the gripper opened, and how far the red block was then,
+  horizontally, from the target block and from the other one (a stack counts within 3 cm).
+
+It classifies the moment as ``target`` or ``other`` (within ``--near`` of it, 5 cm by
+default), ``elsewhere`` or ``never``, and adds the medians of both distances; for models
+that supervise explicit features (civil, explicit), their median error on both marked
+objects on the frames where each is in view. A policy that chooses by the distractor (the
+toy block's colour, on the test split) goes to the other object about half the time; one
+that chooses right but lands off the target shows as ``elsewhere`` with a small
+target distance.
+
+Runs the exported ONNX models in-process with the simulator (SimEnv), the runtime's
+onnxruntime sessions but not the robot loop, on the same scenarios for every model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from civil.runtime.policy import PolicyRunner
+from civil.sim_robot.annotate import marker_readings, visible
+from civil.sim_robot.env import SimEnv
+from civil.sim_robot.tasks import sample_scenario
+from civil.sim_robot.world import static_camera_pose
+
+LOW_M = 0.06  # grasp point height under which a light policy is going for a button
+MAX_STEPS = 200  # 20 s at 10 Hz, the runtime's episode limit
+OUTCOMES = ("target", "other", "elsewhere", "never")
+TASKS = ("light", "stack")
+
+
+def other_object(task: str, target: str) -> str:
+    pair = ("green button", "blue button") if task == "light" else ("blue block", "pink block")
+    return pair[1] if target == pair[0] else pair[0]
+
+
+def classify(point: np.ndarray | None, target: np.ndarray, other: np.ndarray, near: float) -> str:
+    """Which of the two objects the decisive point is within ``near`` of (the nearer one)."""
+    if point is None:
+        return "never"
+    d_target = float(np.linalg.norm(point - target))
+    d_other = float(np.linalg.norm(point - other))
+    if min(d_target, d_other) > near:
+        return "elsewhere"
+    return "target" if d_target <= d_other else "other"
+
+
+def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: float) -> dict:
+    task = runner.meta.task
+    scenario = sample_scenario(task, split, seed)
+    obs = env.reset(scenario)
+    runner.reset()
+    world = env.world
+    other = other_object(task, scenario.target)
+    xy = {n: np.asarray(world.object_pose(n)[0][:2]) for n in (scenario.target, other)}
+    marked_ids = [world.objects[n] for n in scenario.marked]
+    camera = static_camera_pose()
+    supervised = runner.meta.method in ("civil", "explicit")
+    errors: list[list[float]] = [[] for _ in scenario.marked]
+    point, lowest, closed = None, np.inf, bool(scenario.in_gripper)
+    for _ in range(MAX_STEPS):
+        static = runner.encode_static(obs.static)
+        if supervised:
+            poses = [world.object_pose(n) for n in scenario.marked]
+            truth = marker_readings(poses, visible(obs.static_seg, marked_ids), camera)
+            for i, row in enumerate(truth.reshape(-1, 6)):
+                if not np.isnan(row).any():
+                    errors[i].append(
+                        float(np.linalg.norm(static.markers[6 * i : 6 * i + 3] - row[:3]))
+                    )
+        runner.push(obs.state, static, runner.encode_ego(obs.ego))
+        a = runner.act()
+        was = closed
+        closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
+        hand = world.grasp_pose()[0]
+        if task == "light" and hand[2] < LOW_M and hand[2] < lowest:
+            lowest, point = float(hand[2]), np.asarray(hand[:2])
+        if task == "stack" and was and not closed and point is None:
+            point = np.asarray(world.object_pose("red block")[0][:2])
+        env.step(np.append(a[:7], float(closed)))
+        obs = env.observe()
+        if env.success() or env.failed:
+            break
+    dist = {
+        k: float(np.linalg.norm(point - v)) if point is not None else np.nan for k, v in xy.items()
+    }
+    return {
+        "seed": seed,
+        "seen": scenario.seen,
+        "light_on": scenario.light_on,
+        "success": bool(env.success()),
+        "outcome": classify(point, xy[scenario.target], xy[other], near),
+        "to_target_m": dist[scenario.target],
+        "to_other_m": dist[other],
+        "marker_error_m": [float(np.median(e)) if e else np.nan for e in errors],
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    n = len(rows)
+    out: dict = {f"went_{k}": sum(r["outcome"] == k for r in rows) / n for k in OUTCOMES}
+    out["success_rate"] = sum(r["success"] for r in rows) / n
+    for k in ("target", "other"):
+        d = [r[f"to_{k}_m"] for r in rows if np.isfinite(r[f"to_{k}_m"])]
+        out[f"to_{k}_mm_median"] = 1000 * float(np.median(d)) if d else float("nan")
+    for i in range(2):
+        e = [r["marker_error_m"][i] for r in rows if np.isfinite(r["marker_error_m"][i])]
+        out[f"marker{i}_error_mm_median"] = 1000 * float(np.median(e)) if e else float("nan")
+    out["episodes"] = n
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("models", type=Path, nargs="+")
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=500000, help="first scenario seed")
+    p.add_argument(
+        "--near", type=float, default=0.05, help="m within which a point is at an object"
+    )
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    runners = {str(m): PolicyRunner(m) for m in args.models}
+    for name, r in runners.items():
+        if r.meta.task not in TASKS:
+            p.error(f"{name}: a {r.meta.task} model; this measures {' and '.join(TASKS)}")
+    env = SimEnv(render=True)
+    results = {}
+    try:
+        for name, runner in runners.items():
+            rows = [
+                rollout(env, runner, args.split, args.seed + i, args.near)
+                for i in range(args.episodes)
+            ]
+            results[name] = {"summary": summarise(rows), "episodes": rows}
+    finally:
+        env.close()
+    if args.json:
+        print(json.dumps({k: v["summary"] for k, v in results.items()}))
+        return 0
+    cols = [
+        "success_rate",
+        *(f"went_{k}" for k in OUTCOMES),
+        "to_target_mm_median",
+        "to_other_mm_median",
+        "marker0_error_mm_median",
+        "marker1_error_mm_median",
+    ]
+    print("| model | " + " | ".join(cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    for name, res in results.items():
+        s = res["summary"]
+        print(f"| {name} | " + " | ".join(f"{s[c]:.2f}" for c in cols) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
