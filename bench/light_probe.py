@@ -2,9 +2,7 @@
 
     python bench/light_probe.py DATA.hdf5 [--steps 400] [--masked] [--json]
 
-Trains a fresh static encoder of the fast preset, with and without the keypoint presence
-features (each keypoint map's maximum next to its position), to classify single static
-frames of the training demonstrations as light on or off (binary cross-entropy on one
+Trains a fresh static encoder of the fast preset to classify single static frames of the training demonstrations as light on or off (binary cross-entropy on one
 extra output), then reports the accuracy on held-out frames: the validation
 demonstrations (the train distribution, where the toy block's colour also tells) and the
 play episodes (random scenes, where only the bulb tells). ``--masked`` trains on the
@@ -21,7 +19,6 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +52,10 @@ def accuracy(net: ImageEncoder, frames, idx: np.ndarray, labels: np.ndarray, mas
     return float(np.concatenate(hits).mean())
 
 
-def probe(frames, labels, train_idx, held_out, presence: bool, args) -> dict:
+def probe(frames, labels, train_idx, held_out, args) -> dict:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = replace(preset("fast", "bc").model, keypoint_presence=presence)
+    cfg = preset("fast", "bc").model
     net = ImageEncoder(cfg, cfg.static_size, 1)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
     target = torch.from_numpy(labels)
@@ -72,7 +69,7 @@ def probe(frames, labels, train_idx, held_out, presence: bool, args) -> dict:
         opt.step()
         losses.append(loss.item())
     net.eval()
-    out = {"presence": presence, "final_loss": float(np.mean(losses[-50:]))}
+    out = {"final_loss": float(np.mean(losses[-50:]))}
     out["train_accuracy"] = accuracy(net, frames, train_idx[::3], labels, args.masked)
     for name, idx in held_out.items():
         out[f"{name}_accuracy"] = accuracy(net, frames, idx, labels, args.masked)

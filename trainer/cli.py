@@ -52,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="what the action network predicts (default: the preset's, cartesian)",
     )
     p.add_argument(
+        "--history",
+        type=int,
+        help="past timesteps the policy sees besides the current one (default: the preset's, 4)",
+    )
+    p.add_argument(
         "--absolute-markers",
         action="store_true",
         help="the explicit token sees phi_explicit only, not the markers relative to the hand",
@@ -88,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["batch_windows"] = args.batch
         if args.action_space is not None:
             overrides["action_space"] = args.action_space
+        if args.history is not None:
+            overrides["history"] = args.history
         if args.absolute_markers:
             overrides["relative_markers"] = False
         if args.detach_explicit is not None:

@@ -67,10 +67,6 @@ class ModelConfig:
     cnn_channels: tuple[int, ...] = (32, 64, 64, 64)
     cnn_strides: tuple[int, ...] = (2, 1, 2, 1)  # keypoint maps at 1/4 of the input size
     keypoints: int = 32  # spatial-softmax keypoints of the small CNN
-    # The small CNN's head also sees how strongly each keypoint's feature is present (the
-    # maximum of its map), not only where: a keypoint's expected position cannot tell a lit
-    # bulb from an unlit one that stands where it always stands (docs/RESULTS.md, light).
-    keypoint_presence: bool = True
     grasp_point: bool = True  # the state token also sees the grasp point (forward kinematics)
     # What the action network predicts: joint velocities, or the grasp point's twist (the
     # paper's simulation actions) turned into joint velocities by resolved-rate control
@@ -144,7 +140,6 @@ class ModelConfig:
         for key in ("static_size", "ego_size", "cnn_channels", "cnn_strides"):
             if key in d:
                 d[key] = tuple(d[key])
-        d.setdefault("keypoint_presence", False)  # configs recorded before it existed
         return cls(**d)
 
 

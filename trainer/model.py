@@ -57,19 +57,10 @@ class SpatialSoftmax(nn.Module):
 
 
 class SmallCNN(nn.Module):
-    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, an MLP head.
-
-    With ``presence`` the head also gets each keypoint map's maximum: whether (and how
-    strongly) its feature is in the image, which the keypoint's position does not say.
-    """
+    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head."""
 
     def __init__(
-        self,
-        channels: tuple[int, ...],
-        strides: tuple[int, ...],
-        keypoints: int,
-        out_dim: int,
-        presence: bool = False,
+        self, channels: tuple[int, ...], strides: tuple[int, ...], keypoints: int, out_dim: int
     ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
@@ -84,19 +75,12 @@ class SmallCNN(nn.Module):
         self.body = nn.Sequential(*layers)
         self.keypoints = nn.Conv2d(c_in, keypoints, 1)
         self.softmax = SpatialSoftmax(keypoints)
-        self.presence = presence
         self.head = nn.Sequential(
-            nn.Linear((3 if presence else 2) * keypoints, 256),
-            nn.ReLU(inplace=True),
-            nn.Linear(256, out_dim),
+            nn.Linear(2 * keypoints, 256), nn.ReLU(inplace=True), nn.Linear(256, out_dim)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        maps = self.keypoints(self.body(x))  # (B, K, h, w)
-        features = self.softmax(maps)  # (B, 2K) positions
-        if self.presence:
-            features = torch.cat([features, maps.float().amax(dim=(2, 3))], dim=1)
-        return self.head(features.float())
+        return self.head(self.softmax(self.keypoints(self.body(x))).float())
 
 
 class BasicBlock(nn.Module):
@@ -183,9 +167,7 @@ class ImageEncoder(nn.Module):
         if cfg.encoder == "resnet18":
             self.net: nn.Module = ResNet18(out_dim)
         else:
-            self.net = SmallCNN(
-                cfg.cnn_channels, cfg.cnn_strides, cfg.keypoints, out_dim, cfg.keypoint_presence
-            )
+            self.net = SmallCNN(cfg.cnn_channels, cfg.cnn_strides, cfg.keypoints, out_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.net(preprocess(images, self.size)).float()

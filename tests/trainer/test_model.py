@@ -8,7 +8,7 @@ import torch
 
 from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, preset
 from civil.trainer.kinematics import FrankaKinematics
-from civil.trainer.model import CivilModel, Policy, ResNet18, SmallCNN, preprocess
+from civil.trainer.model import CivilModel, Policy, ResNet18
 from civil.trainer.train import explicit_loss, masked
 
 
@@ -216,59 +216,6 @@ def test_causal_encoder_converges_to_the_masked_features() -> None:
         value.backward()
         opt.step()
     assert loss().item() < 0.1 * start
-
-
-def _lamp_images(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """A lamp that never moves, lit (yellow) or not (grey), and a red block that does."""
-    imgs = np.full((n, 48, 48, 3), 90, np.uint8)
-    lit = rng.integers(0, 2, n)
-    for i in range(n):
-        y, x = rng.integers(4, 28, 2)
-        imgs[i, y : y + 8, x + 16 : x + 24] = (200, 30, 30)
-        imgs[i, 4:10, 4:10] = (240, 210, 30) if lit[i] else (120, 120, 130)
-    return torch.from_numpy(imgs), torch.from_numpy(lit.astype(np.float32))
-
-
-def test_keypoint_presence_reads_a_lamp_that_never_moves() -> None:
-    """Whether a fixed lamp is lit changes no keypoint's position much; the presence
-    features (each keypoint map's maximum) say it, and the head learns it from them."""
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    net = SmallCNN((8, 8), (2, 1), keypoints=8, out_dim=1, presence=True)
-    assert net.head[0].in_features == 3 * 8
-    x, lit = _lamp_images(256, rng)
-    test_x, test_lit = _lamp_images(128, rng)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for _ in range(150):
-        idx = torch.from_numpy(rng.integers(0, 256, 32))
-        logit = net(preprocess(x[idx], (48, 48)))[:, 0]
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(logit, lit[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    net.eval()
-    with torch.no_grad():
-        inputs = preprocess(test_x, (48, 48))
-        guess = net(inputs)[:, 0] > 0
-        # The extra features are the keypoint maps' maxima, after the positions.
-        maps = net.keypoints(net.body(inputs))
-        features = torch.cat([net.softmax(maps), maps.amax(dim=(2, 3))], dim=1)
-        assert torch.allclose(net.head(features)[:, 0], net(inputs)[:, 0])
-    accuracy = (guess == test_lit.bool()).float().mean().item()
-    assert accuracy >= 0.95, accuracy
-
-
-def test_configs_recorded_before_keypoint_presence_build_the_old_head() -> None:
-    recorded = ModelConfig().to_dict()
-    del recorded["keypoint_presence"]
-    old = ModelConfig.from_dict(recorded)
-    assert not old.keypoint_presence and ModelConfig().keypoint_presence
-    k = old.keypoints
-    assert CivilModel(old, with_causal=False).encoders.static.net.head[0].in_features == 2 * k
-    assert (
-        CivilModel(ModelConfig(), with_causal=False).encoders.static.net.head[0].in_features
-        == 3 * k
-    )
 
 
 def test_resnet18_takes_torchvision_names() -> None:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from civil.runtime.model_dir import verify
 from civil.runtime.transport import free_endpoint
 from civil.sim_robot.dataset import DatasetError
 from civil.trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -248,7 +249,8 @@ def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_doe
 
 def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path) -> None:
     """light marks both buttons (d_b = 12, the preset says 6): the checkpoint records the
-    model as trained, so it loads and exports."""
+    model as trained, so it loads and exports (here with a history other than the
+    preset's, which the exported model carries to the runtime)."""
     from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder
 
     data = tmp_path / "light.hdf5"
@@ -257,7 +259,8 @@ def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path)
         packaged_grounder(),
     )
     out = tmp_path / "light.pt"
-    argv = ["--method", "civil", "--epochs", "1", "--phase2-epochs", "1", "--no-progress"]
+    argv = ["--method", "civil", "--epochs", "1", "--phase2-epochs", "1", "--history", "2"]
+    argv.append("--no-progress")
     r = subprocess.run(
         [sys.executable, "-m", "civil.trainer", str(data), "--out", str(out), *argv],
         capture_output=True,
@@ -266,6 +269,7 @@ def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path)
     assert r.returncode == 0, r.stderr[-2000:]
     ck = load_checkpoint(out)
     assert ck.config.model.marker_dim == ck.meta["marker_dim"] == 12
+    assert ck.config.model.history == ck.model.cfg.history == 2
     exported = subprocess.run(
         [sys.executable, "-m", "civil.export.cli", str(out), "--out", str(tmp_path / "light")],
         capture_output=True,
@@ -273,3 +277,4 @@ def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path)
     )
     assert exported.returncode == 0, exported.stderr[-2000:]
     assert (tmp_path / "light" / "policy.onnx").is_file()
+    assert verify(tmp_path / "light")[0].history == 2
