@@ -15,7 +15,11 @@ block (on) or the pink one (off). Per episode it records the decisive moment:
   horizontally, from the target block and from the other one (a stack counts within 3 cm).
 
 It classifies the moment as ``target`` or ``other`` (within ``--near`` of it, 5 cm by
-default), ``elsewhere`` or ``never``, and adds the medians of both distances; for models
+default), ``elsewhere`` or ``never``, and adds the medians of both distances. Whatever
+the distance, the nearer of the two objects is the one the policy chose: on the
+scenarios where the toy block's colour says the opposite of the light (half of the test
+split; none of the train split), ``follows_toy`` is the fraction in which it chose the
+object the toy's colour points to, the causal confusion the tasks are built to show. For models
 that supervise explicit features (civil, explicit), their median error on both marked
 objects on the frames where each is in view. A policy that chooses by the distractor (the
 toy block's colour, on the test split) goes to the other object about half the time; one
@@ -38,7 +42,7 @@ import numpy as np
 from civil.runtime.policy import PolicyRunner
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.env import SimEnv
-from civil.sim_robot.tasks import sample_scenario
+from civil.sim_robot.tasks import TOY_ON_RGBA, sample_scenario
 from civil.sim_robot.world import static_camera_pose
 
 LOW_M = 0.06  # grasp point height under which a light policy is going for a button
@@ -102,12 +106,17 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
     dist = {
         k: float(np.linalg.norm(point - v)) if point is not None else np.nan for k, v in xy.items()
     }
+    toy = next(o for o in scenario.scene.objects if o.name == "toy block")
+    toy_says_on = tuple(toy.rgba) == TOY_ON_RGBA
     return {
         "seed": seed,
         "seen": scenario.seen,
         "light_on": scenario.light_on,
         "success": bool(env.success()),
         "outcome": classify(point, xy[scenario.target], xy[other], near),
+        "chose": "" if point is None else min(dist, key=dist.get),
+        "toy_contradicts": toy_says_on != scenario.light_on,
+        "target": scenario.target,
         "to_target_m": dist[scenario.target],
         "to_other_m": dist[other],
         "marker_error_m": [float(np.median(e)) if e else np.nan for e in errors],
@@ -118,6 +127,13 @@ def summarise(rows: list[dict]) -> dict:
     n = len(rows)
     out: dict = {f"went_{k}": sum(r["outcome"] == k for r in rows) / n for k in OUTCOMES}
     out["success_rate"] = sum(r["success"] for r in rows) / n
+    chose = [r for r in rows if r["chose"]]
+    out["chose_target"] = sum(r["chose"] == r["target"] for r in chose) / max(1, len(chose))
+    torn = [r for r in chose if r["toy_contradicts"]]
+    out["follows_toy"] = (
+        sum(r["chose"] != r["target"] for r in torn) / len(torn) if torn else float("nan")
+    )
+    out["toy_contradicts"] = len(torn)
     for k in ("target", "other"):
         d = [r[f"to_{k}_m"] for r in rows if np.isfinite(r[f"to_{k}_m"])]
         out[f"to_{k}_mm_median"] = 1000 * float(np.median(d)) if d else float("nan")
@@ -160,6 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     cols = [
         "success_rate",
         *(f"went_{k}" for k in OUTCOMES),
+        "chose_target",
+        "follows_toy",
+        "toy_contradicts",
         "to_target_mm_median",
         "to_other_mm_median",
         "marker0_error_mm_median",

@@ -43,3 +43,8 @@ def feature_error() -> ModuleType:
 @pytest.fixture(scope="module")
 def explicit_probe() -> ModuleType:
     return load_bench("explicit_probe")
+
+
+@pytest.fixture(scope="module")
+def outcomes() -> ModuleType:
+    return load_bench("outcomes")

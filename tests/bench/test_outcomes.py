@@ -1,0 +1,60 @@
+"""bench/outcomes.py: where a light or stack policy went down, which object it chose, and
+whether it followed the toy block's colour instead of the light."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_decisive_point_goes_to_the_nearer_object_within_reach(outcomes) -> None:
+    target, other = np.array([0.50, 0.15]), np.array([0.50, -0.15])
+    assert outcomes.classify(None, target, other, 0.05) == "never"
+    assert outcomes.classify(np.array([0.51, 0.13]), target, other, 0.05) == "target"
+    assert outcomes.classify(np.array([0.49, -0.12]), target, other, 0.05) == "other"
+    assert outcomes.classify(np.array([0.50, 0.0]), target, other, 0.05) == "elsewhere"
+    assert outcomes.other_object("light", "green button") == "blue button"
+    assert outcomes.other_object("stack", "pink block") == "blue block"
+
+
+def _row(target: str, chose: str, torn: bool, success: bool = False) -> dict:
+    return {
+        "success": success,
+        "outcome": "target" if chose == target else "other",
+        "chose": chose,
+        "target": target,
+        "toy_contradicts": torn,
+        "to_target_m": 0.02 if chose == target else 0.2,
+        "to_other_m": 0.2 if chose == target else 0.02,
+        "marker_error_m": [np.nan, np.nan],
+    }
+
+
+def test_follows_toy_counts_only_the_scenarios_where_the_toy_contradicts_the_light(
+    outcomes,
+) -> None:
+    g, b = "green button", "blue button"
+    rows = [
+        _row(g, g, torn=False, success=True),  # light and toy agree: says nothing
+        _row(g, b, torn=False),
+        _row(g, b, torn=True),  # chose what the toy said
+        _row(b, g, torn=True),  # the same
+        _row(b, b, torn=True),  # chose by the light
+    ]
+    s = outcomes.summarise(rows)
+    assert s["toy_contradicts"] == 3
+    assert s["follows_toy"] == pytest.approx(2 / 3)
+    assert s["chose_target"] == pytest.approx(2 / 5)
+    assert s["success_rate"] == pytest.approx(1 / 5)
+    assert sum(s[f"went_{k}"] for k in outcomes.OUTCOMES) == pytest.approx(1.0)
+
+
+def test_a_pick_model_is_refused_with_a_one_line_error(outcomes, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        outcomes.main([str(ROOT / "runtime" / "models" / "pick"), "--episodes", "1"])
+    assert exc.value.code == 2
+    assert "a pick model" in capsys.readouterr().err
