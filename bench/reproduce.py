@@ -3,6 +3,7 @@
     python bench/reproduce.py [--out runs/reproduce] [--tasks pick light stack]
                               [--demos 10 20 40] [--seeds 0 1 2]
                               [--methods civil bc explicit implicit] [--episodes 50]
+                              [--epochs N]
     python bench/reproduce.py --report-only [--out runs/reproduce]
 
 For each task and seed it collects the largest number of demonstrations asked for (with as
@@ -11,6 +12,10 @@ first N play episodes of that file (``civil-train --demos N``), so a learning cu
 compares the same demonstrations. For each (task, N, seed, method) it trains with the fast
 preset, exports, and evaluates with ``civil-eval`` on the test split, seen and unseen target
 regions reported apart. Every step is the project's own command line, run as a subprocess.
+
+``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
+(``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule in
+``recipe.json`` and refuses another one, so a resumed folder never mixes schedules.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
@@ -131,7 +136,22 @@ def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path 
     return path
 
 
-def one_run(steps: Steps, run: Run, data: Path, episodes: int) -> Path | None:
+def check_recipe(out: Path, recipe: dict) -> str | None:
+    """Record the training schedule of a folder, or say why it differs from the recorded one."""
+    path = out / "recipe.json"
+    if path.exists():
+        recorded = json.loads(path.read_text())
+        if recorded != recipe:
+            return f"{out} was trained with {recorded}, not {recipe}: use another --out"
+        return None
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_write(path, json.dumps(recipe) + "\n")
+    return None
+
+
+def one_run(
+    steps: Steps, run: Run, data: Path, episodes: int, epochs: int | None = None
+) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
     ckpt, model, result = (
@@ -156,6 +176,7 @@ def one_run(steps: Steps, run: Run, data: Path, episodes: int) -> Path | None:
             "--out",
             str(ckpt),
             "--no-progress",
+            *([] if epochs is None else ["--epochs", str(epochs)]),
         ],
     )
     ok = ok and steps.run(
@@ -319,12 +340,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--episodes", type=int, default=50, help="test episodes per evaluation")
+    p.add_argument("--epochs", type=int, help="phase-1 epochs of every run (default: the preset's)")
     p.add_argument("--report-only", action="store_true", help="summarise finished runs only")
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
     args = p.parse_args(argv)
     if min(args.demos) < 2 or args.episodes < 1:
         p.error("--demos must be >= 2 (one episode is held out) and --episodes >= 1")
+    if args.epochs is not None and args.epochs < 1:
+        p.error("--epochs must be >= 1")
     if not args.report_only:
+        problem = check_recipe(args.out, {"epochs": args.epochs})
+        if problem:
+            p.error(problem)
         steps = Steps(args.out, args.dry_run)
         runs = [
             Run(task, n, seed, method)
@@ -341,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
             if data is None:
                 failed += 1
                 continue
-            failed += one_run(steps, run, data, args.episodes) is None
+            failed += one_run(steps, run, data, args.episodes, args.epochs) is None
         if failed:
             print(
                 f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",

@@ -77,3 +77,19 @@ def test_ceiling_probe_sees_positions_carried_over_unseen_frames(ceiling) -> Non
     assert carried[1].tolist() == [1, 2, 3, 4, 5, 6]  # the last reading of its episode
     assert carried[3].tolist() == [0] * 6  # a new episode starts from zeros
     assert ceiling.positions_only(carried)[2].tolist() == [7, 8, 9, 0, 0, 0]
+
+
+def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    assert reproduce.check_recipe(out, {"epochs": 150}) is None  # recorded
+    assert reproduce.check_recipe(out, {"epochs": 150}) is None  # the same: resumes
+    assert "use another --out" in reproduce.check_recipe(out, {"epochs": None})
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(out), "--tasks", "light", "--dry-run"])
+    assert exc.value.code == 2 and "trained with {'epochs': 150}" in capsys.readouterr().err
+    steps = reproduce.Steps(out, dry_run=True)
+    run = reproduce.Run("light", 40, 0, "bc")
+    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, epochs=150) is None
+    log = (out / "reproduce.log").read_text()
+    assert "would run civil-train" in log and "--demos 40 --seed 0" in log
+    assert log.rstrip().endswith("--epochs 150")
