@@ -205,6 +205,12 @@ class DatasetWriter:
             raise DatasetError(
                 f"{self.path} exists: pass --append to continue it, or choose another --out"
             )
+        if self.path.is_symlink():
+            # Appending moves the file into <out>.parts/; a link moved there stops pointing
+            # where it did (a relative one) and the data would seem lost.
+            raise DatasetError(
+                f"{self.path} is a symbolic link: write to a copy, or to {self.path.resolve()}"
+            )
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.parts.mkdir(exist_ok=True)
         self._links: dict[str, list[tuple[str, str, str, int]]] = {"data": [], "play": []}

@@ -165,6 +165,22 @@ def test_existing_file_needs_append_and_append_adds_to_it(tmp_path: Path) -> Non
     assert check(out) == []
 
 
+def test_appending_through_a_symbolic_link_is_refused_and_moves_nothing(tmp_path: Path) -> None:
+    (tmp_path / "a").mkdir()
+    real = tmp_path / "a" / "d.hdf5"
+    w = DatasetWriter(real, meta())
+    w.add(episode(5, 1))
+    w.consolidate()
+    (tmp_path / "b").mkdir()
+    link = tmp_path / "b" / "d.hdf5"
+    link.symlink_to("../a/d.hdf5")
+    with pytest.raises(DatasetError, match="symbolic link"):
+        DatasetWriter(link, meta(), append=True)
+    assert link.is_symlink() and link.resolve() == real.resolve()
+    assert not (tmp_path / "b" / "d.hdf5.parts").exists()
+    assert check(real) == []
+
+
 WRITER_SCRIPT = textwrap.dedent(
     """
     from pathlib import Path
