@@ -48,3 +48,8 @@ def explicit_probe() -> ModuleType:
 @pytest.fixture(scope="module")
 def outcomes() -> ModuleType:
     return load_bench("outcomes")
+
+
+@pytest.fixture(scope="module")
+def first_decision() -> ModuleType:
+    return load_bench("first_decision")

@@ -58,3 +58,15 @@ def test_a_pick_model_is_refused_with_a_one_line_error(outcomes, capsys) -> None
         outcomes.main([str(ROOT / "runtime" / "models" / "pick"), "--episodes", "1"])
     assert exc.value.code == 2
     assert "a pick model" in capsys.readouterr().err
+
+
+def test_the_first_step_heads_for_the_object_its_velocity_points_at_more(first_decision) -> None:
+    hand = np.array([[0.3, 0.0], [0.3, 0.0], [0.3, 0.0]])
+    target = np.array([[0.5, 0.15], [0.5, -0.15], [0.5, 0.15]])
+    other = np.array([[0.5, -0.15], [0.5, 0.15], [0.5, -0.15]])
+    # Straight ahead but a little to +y; the same to +y toward an object at -y; -y.
+    v = np.array([[0.2, 0.03], [0.2, 0.03], [0.1, -0.05]])
+    heads = first_decision.heads_for_target(v, hand, target, other)
+    assert heads.tolist() == [True, False, False]
+    # The speed does not matter, only the direction.
+    assert first_decision.heads_for_target(10 * v, hand, target, other).tolist() == heads.tolist()
