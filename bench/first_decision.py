@@ -28,7 +28,7 @@ from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.data import load_frames, split_episodes, windows
 from civil.trainer.train import _images
 
-PAIRS = {"light": ("green button", "blue button"), "stack": ("blue block", "pink block")}
+TASKS = ("light", "stack")  # a choice between their two marked objects
 
 
 def first_windows(frames, episodes: list[int], history: int) -> np.ndarray:
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     frames = load_frames(args.data, 0, 0)
-    if frames.meta.task not in PAIRS:
+    if frames.meta.task not in TASKS:
         p.error(
             f"{args.data}: a {frames.meta.task} dataset; the first decision is light's and stack's"
         )
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in ds.names(False):
             sc = json.loads(ds.group(name, False).attrs["scenario"])
             pos = {o["name"]: o["position"][:2] for o in sc["scene"]["objects"]}
-            other = next(n for n in PAIRS[sc["task"]] if n != sc["target"])
+            other = next(n for n in sc["marked"] if n != sc["target"])
             objects.append((pos[sc["target"]], pos[other]))
     objects = np.asarray(objects, np.float32)
     results = []

@@ -2,10 +2,11 @@
 
     python bench/light_probe.py DATA.hdf5 [--steps 400] [--masked] [--json]
 
-Trains a fresh static encoder of the fast preset to classify single static frames of the training demonstrations as light on or off (binary cross-entropy on one
-extra output), then reports the accuracy on held-out frames: the validation
-demonstrations (the train distribution, where the toy block's colour also tells) and the
-play episodes (random scenes, where only the bulb tells). ``--masked`` trains on the
+Trains a fresh static encoder of the fast preset to classify single static frames of the
+training demonstrations as light on or off (binary cross-entropy on one output), then
+reports the accuracy on held-out frames: the validation demonstrations (the train
+distribution, where the toy block's colour also tells) and the play episodes (random
+scenes, where only the bulb tells). ``--masked`` trains on the
 masked images y' that CIVIL's phase-1 encoder sees (the bulb is named in the prompts, so
 it stays in them); by default the unmasked images BC sees.
 
@@ -95,17 +96,14 @@ def main(argv: list[str] | None = None) -> int:
     held_out = {"val": episode_frames(frames.episodes, val_eps)}
     if frames.play:
         held_out["play"] = episode_frames(frames.play, range(len(frames.play)))
-    rows = [
-        probe(frames, labels, train_idx, held_out, presence, args) for presence in (False, True)
-    ]
+    row = probe(frames, labels, train_idx, held_out, args)
     if args.json:
-        print(json.dumps({"data": str(args.data), "masked": args.masked, "rows": rows}))
+        print(json.dumps({"data": str(args.data), "masked": args.masked, **row}))
         return 0
-    cols = [c for c in rows[0] if c != "presence"]
-    print("| keypoint presence | " + " | ".join(cols) + " |")
-    print("|---|" + "---:|" * len(cols))
-    for r in rows:
-        print(f"| {r['presence']} | " + " | ".join(f"{r[c]:.3f}" for c in cols) + " |")
+    print("| images | " + " | ".join(row) + " |")
+    print("|---|" + "---:|" * len(row))
+    values = " | ".join(f"{v:.3f}" for v in row.values())
+    print(f"| {'masked' if args.masked else 'unmasked'} | {values} |")
     return 0
 
 

@@ -51,9 +51,9 @@ OUTCOMES = ("target", "other", "elsewhere", "never")
 TASKS = ("light", "stack")
 
 
-def other_object(task: str, target: str) -> str:
-    pair = ("green button", "blue button") if task == "light" else ("blue block", "pink block")
-    return pair[1] if target == pair[0] else pair[0]
+def other_object(marked: tuple[str, ...], target: str) -> str:
+    """The marked object that is not the target: light and stack mark exactly their two."""
+    return next(n for n in marked if n != target)
 
 
 def classify(point: np.ndarray | None, target: np.ndarray, other: np.ndarray, near: float) -> str:
@@ -73,7 +73,7 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
     obs = env.reset(scenario)
     runner.reset()
     world = env.world
-    other = other_object(task, scenario.target)
+    other = other_object(scenario.marked, scenario.target)
     xy = {n: np.asarray(world.object_pose(n)[0][:2]) for n in (scenario.target, other)}
     marked_ids = [world.objects[n] for n in scenario.marked]
     camera = static_camera_pose()
@@ -167,11 +167,11 @@ def main(argv: list[str] | None = None) -> int:
                 rollout(env, runner, args.split, args.seed + i, args.near)
                 for i in range(args.episodes)
             ]
-            results[name] = {"summary": summarise(rows), "episodes": rows}
+            results[name] = summarise(rows)
     finally:
         env.close()
     if args.json:
-        print(json.dumps({k: v["summary"] for k, v in results.items()}))
+        print(json.dumps(results))
         return 0
     cols = [
         "success_rate",
@@ -186,8 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print("| model | " + " | ".join(cols) + " |")
     print("|---|" + "---:|" * len(cols))
-    for name, res in results.items():
-        s = res["summary"]
+    for name, s in results.items():
         print(f"| {name} | " + " | ".join(f"{s[c]:.2f}" for c in cols) + " |")
     return 0
 

@@ -3,10 +3,13 @@ whether it followed the toy block's colour instead of the light."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from civil.trainer.data import load_frames
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -17,8 +20,12 @@ def test_the_decisive_point_goes_to_the_nearer_object_within_reach(outcomes) -> 
     assert outcomes.classify(np.array([0.51, 0.13]), target, other, 0.05) == "target"
     assert outcomes.classify(np.array([0.49, -0.12]), target, other, 0.05) == "other"
     assert outcomes.classify(np.array([0.50, 0.0]), target, other, 0.05) == "elsewhere"
-    assert outcomes.other_object("light", "green button") == "blue button"
-    assert outcomes.other_object("stack", "pink block") == "blue block"
+    from civil.sim_robot.tasks import sample_scenario
+
+    for task in ("light", "stack"):
+        sc = sample_scenario(task, "test", 0)
+        other = outcomes.other_object(sc.marked, sc.target)
+        assert other != sc.target and {other, sc.target} == set(sc.marked)
 
 
 def _row(target: str, chose: str, torn: bool, success: bool = False) -> dict:
@@ -70,3 +77,15 @@ def test_the_first_step_heads_for_the_object_its_velocity_points_at_more(first_d
     assert heads.tolist() == [True, False, False]
     # The speed does not matter, only the direction.
     assert first_decision.heads_for_target(10 * v, hand, target, other).tolist() == heads.tolist()
+
+
+def test_light_probe_trains_and_reports_held_out_accuracy(
+    light_probe, tiny_light_dataset: Path, capsys
+) -> None:
+    argv = [str(tiny_light_dataset), "--steps", "3", "--demos", "4", "--json"]
+    assert light_probe.main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("train_accuracy", "val_accuracy", "play_accuracy"):
+        assert 0.0 <= out[key] <= 1.0
+    labels = light_probe.light_labels(tiny_light_dataset, load_frames(tiny_light_dataset, 4))
+    assert set(np.unique(labels)) <= {0.0, 1.0}
