@@ -2,7 +2,12 @@
 
     civil-train DATA.hdf5 --method civil|bc|explicit|implicit --preset fast|paper --out model.pt
                 [--epochs N] [--phase2-epochs N] [--seed S] [--init-weights FILE]
-                [--demos N [--play M]]
+                [--demos N [--play M]] [--causal-loss mse|standardised]
+    civil-train DATA.hdf5 --phase2-from model.pt --out new.pt [--phase2-epochs N]
+                [--causal-loss mse|standardised]
+
+``--phase2-from`` keeps a trained model's phase 1 (f_psi and the policy) and trains its
+causal encoders anew, with the recipe of the checkpoint but for the phase-2 options given.
 
 Under ``torchrun --nproc_per_node N -m civil.trainer ...`` it trains with
 DistributedDataParallel and rank 0 writes the checkpoint.
@@ -17,7 +22,17 @@ import sys
 from pathlib import Path
 
 from civil.sim_robot.dataset import DatasetError
-from civil.trainer.config import ACTION_SPACES, METHODS, PRESETS, preset
+from civil.trainer.config import (
+    ACTION_SPACES,
+    CAUSAL_LOSSES,
+    METHODS,
+    PRESETS,
+    TrainConfig,
+    preset,
+)
+
+# What --phase2-from may change; every other recipe option comes from the checkpoint.
+PHASE2_OPTIONS = ("phase2_epochs", "causal_loss", "batch", "threads", "no_bf16", "seed")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--phase2-epochs", type=int)
     p.add_argument("--batch", type=int, help="windows (phase 1) or frames (phase 2) per batch")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, help="default 0 (with --phase2-from: the checkpoint's)")
     p.add_argument(
         "--demos",
         type=int,
@@ -67,6 +82,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="whether the policy's loss stays off the explicit features, which only "
         "L_explicit then trains (default: the preset's; fast yes, paper no)",
     )
+    p.add_argument(
+        "--causal-loss",
+        choices=CAUSAL_LOSSES,
+        help="L_causal: every feature's squared error alike (mse, the preset's), or each "
+        "divided by the feature's variance under f_psi (standardised)",
+    )
+    p.add_argument(
+        "--phase2-from",
+        type=Path,
+        help="a trained civil/implicit checkpoint: keep its phase 1, train the causal encoders anew",
+    )
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--no-progress", action="store_true")
@@ -78,12 +104,20 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     import torch  # noqa: PLC0415
 
-    from civil.trainer.checkpoint import save_checkpoint  # noqa: PLC0415
+    from civil.trainer.checkpoint import (  # noqa: PLC0415
+        CheckpointError,
+        load_checkpoint,
+        save_checkpoint,
+    )
     from civil.trainer.plot import plot_history  # noqa: PLC0415
     from civil.trainer.train import TrainingError, init_distributed, train  # noqa: PLC0415
 
     try:
-        overrides: dict = {"seed": args.seed, "bf16": not args.no_bf16, "threads": args.threads}
+        overrides: dict = {
+            "seed": args.seed or 0,
+            "bf16": not args.no_bf16,
+            "threads": args.threads,
+        }
         if args.demos:
             overrides["demos"] = args.demos
             overrides["play"] = args.demos if args.play is None else args.play
@@ -109,7 +143,14 @@ def main(argv: list[str] | None = None) -> int:
             )
         if args.phase2_epochs is not None:
             overrides["phase2_epochs"] = args.phase2_epochs
-        config = preset(args.preset, args.method, **overrides)
+        if args.causal_loss is not None:
+            overrides["causal_loss"] = args.causal_loss
+        phase1_from = None
+        if args.phase2_from is not None:
+            phase1_from = load_checkpoint(args.phase2_from)
+            config = _phase2_config(args, phase1_from.config)
+        else:
+            config = preset(args.preset, args.method, **overrides)
         init = None
         if args.init_weights is not None:
             if not args.init_weights.is_file():
@@ -125,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         distributed = init_distributed()
         rank = torch.distributed.get_rank() if distributed else 0
         progress = None if args.no_progress or rank != 0 else _progress_bar()
-        result = train(args.data, config, progress=progress, init_weights=init)
+        result = train(
+            args.data, config, progress=progress, init_weights=init, phase1_from=phase1_from
+        )
         if progress is not None:
             progress.close()
         if rank == 0:
@@ -137,14 +180,45 @@ def main(argv: list[str] | None = None) -> int:
             )
             best = min(v for v in result.history["val_action_mse"] if math.isfinite(v))
             print(
-                f"{args.out}: {args.method}/{args.preset}, {result.seconds:.0f} s, best validation action MSE {best:.4f}"
+                f"{args.out}: {config.method}/{config.preset}, {result.seconds:.0f} s, best validation action MSE {best:.4f}"
             )
         if distributed:
             torch.distributed.destroy_process_group()
-    except (DatasetError, TrainingError, ValueError, FileNotFoundError) as exc:
+    except (DatasetError, TrainingError, CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"civil-train: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+def _phase2_config(args: argparse.Namespace, trained: TrainConfig) -> TrainConfig:
+    """The checkpoint's recipe with the phase-2 options of the command line."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    parser = build_parser()
+    given = [
+        "--" + k.replace("_", "-")
+        for k, v in vars(args).items()
+        if k not in (*PHASE2_OPTIONS, "data", "out", "phase2_from", "no_progress")
+        and v != parser.get_default(k)
+    ]
+    if given:
+        raise ValueError(
+            f"--phase2-from takes the recipe from the checkpoint; {', '.join(given)} cannot change it"
+        )
+    if args.seed is not None and args.seed != trained.seed:
+        raise ValueError(
+            f"--phase2-from: the checkpoint was trained with --seed {trained.seed}, which "
+            "chose its validation episodes; give that seed or none"
+        )
+    changes: dict = {"bf16": not args.no_bf16, "threads": args.threads}
+    for key, value in (
+        ("phase2_epochs", args.phase2_epochs),
+        ("causal_loss", args.causal_loss),
+        ("batch_windows", args.batch),
+    ):
+        if value is not None:
+            changes[key] = value
+    return replace(trained, **changes)
 
 
 class _progress_bar:  # noqa: N801 (a callable object used like a function)

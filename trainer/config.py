@@ -14,6 +14,7 @@ METHODS = ("civil", "bc", "explicit", "implicit")
 ENCODERS = ("small_cnn", "resnet18")
 PRESETS = ("fast", "paper")
 ACTION_SPACES = ("joint", "cartesian")
+CAUSAL_LOSSES = ("mse", "standardised")
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -171,6 +172,10 @@ class TrainConfig:
     detach_explicit: bool = True
     demos: int = 0  # train on the first this many demonstrations (0: all)
     play: int = -1  # and the first this many play episodes (-1: all)
+    # L_causal as the paper writes it ("mse": every feature's squared error alike), or
+    # "standardised": each feature's divided by its variance under f_psi, so that one that
+    # varies little, such as the few pixels of a bulb, is not given up (RESULTS.md).
+    causal_loss: str = "mse"
 
     def __post_init__(self) -> None:
         MethodSwitches.of(self.method)
@@ -185,6 +190,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.shift_px < 0 or self.lr_halving_epochs < 0 or self.threads < 0:
             raise ValueError("TrainConfig.shift_px, lr_halving_epochs and threads must be >= 0")
+        if self.causal_loss not in CAUSAL_LOSSES:
+            raise ValueError(
+                f"TrainConfig.causal_loss must be one of {CAUSAL_LOSSES}, got {self.causal_loss!r}"
+            )
         if self.demos < 0 or self.play < -1:
             raise ValueError(
                 f"TrainConfig.demos must be >= 0 and play >= -1, got {self.demos}, {self.play}"

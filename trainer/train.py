@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -46,6 +46,9 @@ from civil.trainer.data import (
     windows,
 )
 from civil.trainer.model import CivilModel, Encoders
+
+if TYPE_CHECKING:
+    from civil.trainer.checkpoint import Checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -141,14 +144,25 @@ def explicit_loss(m: CivilModel, explicit: torch.Tensor, markers: torch.Tensor) 
 
 
 class Phase2(nn.Module):
-    """Causal encoders; ``forward`` returns (L_causal, L_explicit)."""
+    """Causal encoders; ``forward`` returns (L_causal, L_explicit).
 
-    def __init__(self, model: CivilModel, marker_loss: bool) -> None:
+    ``scale`` (one tensor per feature group, or None) divides each feature's squared error
+    by that feature's variance under f_psi: the standardised L_causal, in which a feature
+    that varies little (a bulb of a few pixels) counts as much as one that varies a lot.
+    """
+
+    def __init__(
+        self,
+        model: CivilModel,
+        marker_loss: bool,
+        scale: tuple[torch.Tensor, ...] | None = None,
+    ) -> None:
         super().__init__()
         assert model.causal is not None
         self.causal: Encoders = model.causal
         self.model = model
         self.marker_loss = marker_loss
+        self.scale = scale
 
     def forward(
         self,
@@ -158,9 +172,44 @@ class Phase2(nn.Module):
         markers: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         got = self.causal(static, ego)
-        l_causal = sum(F.mse_loss(g.float(), t) for g, t in zip(got, target, strict=True)) / 3
+        l_causal = causal_loss(got, target, self.scale)
         l_explicit = explicit_loss(self.model, got[0], markers)
         return l_causal, l_explicit if self.marker_loss else l_explicit.detach() * 0
+
+
+def causal_loss(
+    got: tuple[torch.Tensor, ...],
+    target: tuple[torch.Tensor, ...],
+    scale: tuple[torch.Tensor, ...] | None,
+) -> torch.Tensor:
+    """L_causal: the mean over the feature groups of each group's mean squared error, each
+    feature's divided by ``scale`` (its variance) where given."""
+    if scale is None:
+        errors = [F.mse_loss(g.float(), t) for g, t in zip(got, target, strict=True)]
+    else:
+        errors = [
+            ((g.float() - t) ** 2 / v).mean() for g, t, v in zip(got, target, scale, strict=True)
+        ]
+    return sum(errors) / len(errors)
+
+
+@torch.no_grad()
+def feature_variance(
+    encoders: Encoders, frames: Frames, pool: np.ndarray, bf16: bool, rng: np.random.Generator
+) -> tuple[torch.Tensor, ...]:
+    """Per feature of each group, its variance under f_psi on masked images of (up to 2048
+    frames of) the pool; floored at 1e-3 of the group's mean so that a constant feature
+    does not blow the standardised loss up."""
+    idx = np.sort(rng.choice(pool, min(len(pool), 2048), replace=False))
+    parts = []
+    for i in range(0, len(idx), 256):
+        with _autocast(bf16):
+            parts.append([f.float() for f in encoders(*_images(frames, idx[i : i + 256], True))])
+    out = []
+    for group in zip(*parts, strict=True):
+        var = torch.cat(group).var(dim=0)
+        out.append(var.clamp_min(1e-3 * float(var.mean()) + 1e-8))
+    return tuple(out)
 
 
 # ---------------------------------------------------------------- the loop
@@ -241,8 +290,14 @@ def train(
     config: TrainConfig,
     progress: Callable[[str, int, int, dict[str, float]], None] | None = None,
     init_weights: dict[str, torch.Tensor] | None = None,
+    phase1_from: Checkpoint | None = None,
 ) -> TrainResult:
-    """Train a model from a dataset; returns the best model by validation action MSE."""
+    """Train a model from a dataset; returns the best model by validation action MSE.
+
+    With ``phase1_from`` (a checkpoint of a method with phase 2, trained on this dataset)
+    phase 1 is taken from it as it stands and only the causal encoders are trained anew:
+    a different phase 2 on the same f_psi and policy, in minutes instead of an hour.
+    """
     t0 = time.perf_counter()
     rank, world = _dist()
     torch.manual_seed(config.seed)
@@ -259,23 +314,93 @@ def train(
         config = replace(config, model=cfg)
     sw = config.switches
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
-    norm = Normalisation.fit(frames, train_eps)
-    model = CivilModel(cfg, with_causal=sw.phase2)
-    norm.load_into(model)
-    if init_weights is not None:
-        if cfg.encoder != "resnet18":
-            raise TrainingError("--init-weights needs the resnet18 encoder (the paper preset)")
-        for enc in (model.encoders.static, model.encoders.ego):
-            missing = enc.net.load_torchvision(init_weights)
-            if missing:
-                raise TrainingError(
-                    f"--init-weights is not a torchvision ResNet-18 state_dict: missing {missing[:3]}"
-                )
+    history = History()
+    if phase1_from is not None:
+        model = _phase1_of(phase1_from, config, meta.task, train_eps, history)
+    else:
+        model = CivilModel(cfg, with_causal=sw.phase2)
+        Normalisation.fit(frames, train_eps).load_into(model)
+        if init_weights is not None:
+            _load_torchvision(model, init_weights)
+        if config.bf16:
+            model = model.to(memory_format=torch.channels_last)
+        _phase1(model, frames, train_eps, val_eps, config, rng, history, progress, t0)
+    if sw.phase2 and config.phase2_epochs > 0:
+        _phase2(model, frames, train_eps, val_eps, config, rng, history, progress, t0)
+    model.eval()
+    out_meta = {
+        "task": meta.task,
+        "frame_rate_hz": meta.frame_rate_hz,
+        "cameras": {k: v.__dict__ for k, v in meta.cameras.items()},
+        "camera_names": ["static", "ego"],
+        "marker_dim": meta.marker_dim,
+        "marked": list(meta.marked),
+        "relevant": list(meta.relevant),
+        "method": config.method,
+        "history": cfg.history,
+        "dataset": str(data_path),
+        "train_episodes": train_eps,
+        "val_episodes": val_eps,
+        "play_episodes": len(frames.play),
+        "world_size": world,
+    }
+    return TrainResult(
+        model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
+    )
+
+
+def _load_torchvision(model: CivilModel, init_weights: dict[str, torch.Tensor]) -> None:
+    if model.cfg.encoder != "resnet18":
+        raise TrainingError("--init-weights needs the resnet18 encoder (the paper preset)")
+    for enc in (model.encoders.static, model.encoders.ego):
+        missing = enc.net.load_torchvision(init_weights)
+        if missing:
+            raise TrainingError(
+                f"--init-weights is not a torchvision ResNet-18 state_dict: missing {missing[:3]}"
+            )
+
+
+def _phase1_of(
+    ck: Checkpoint, config: TrainConfig, task: str, train_eps: list[int], history: History
+) -> CivilModel:
+    """The model of ``ck`` with its phase 1 (f_psi, the policy, the normalisation) kept,
+    refused unless it was trained the way ``config`` says on this dataset's episodes."""
+    if not config.switches.phase2:
+        raise TrainingError(f"method {config.method} has no phase 2 to train anew")
+    if ck.config.method != config.method or ck.config.model != config.model:
+        raise TrainingError(
+            f"the checkpoint is a {ck.config.method} model of another shape than this "
+            f"{config.method} config asks for"
+        )
+    if ck.meta.get("task") != task or ck.meta.get("train_episodes") != train_eps:
+        raise TrainingError(
+            "the checkpoint was not trained on this dataset's episodes "
+            f"(task {ck.meta.get('task')!r}, not {task!r}, or another split)"
+        )
+    for k, v in ck.history.items():
+        getattr(history, k).extend(
+            x for x, phase in zip(v, ck.history["phase"], strict=True) if phase == 1
+        )
+    model = ck.model
     if config.bf16:
         model = model.to(memory_format=torch.channels_last)
-    history = History()
+    return model
 
-    # ---------------- phase 1
+
+def _phase1(
+    model: CivilModel,
+    frames: Frames,
+    train_eps: list[int],
+    val_eps: list[int],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    history: History,
+    progress: Callable[[str, int, int, dict[str, float]], None] | None,
+    t0: float,
+) -> None:
+    """f_psi and the policy; leaves the best epoch's weights in ``model``."""
+    rank, world = _dist()
+    sw, cfg = config.switches, model.cfg
     if model.causal is not None:  # unused until phase 2; DDP must not wait for its grads
         model.causal.requires_grad_(False)
     phase1 = _wrap(Phase1(model, sw.marker_loss, config.detach_explicit and sw.marker_loss))
@@ -337,107 +462,101 @@ def train(
             )
     model.load_state_dict(best[1])
 
-    # ---------------- phase 2
-    if sw.phase2 and config.phase2_epochs > 0:
-        assert model.causal is not None
-        model.causal.load_state_dict(model.encoders.state_dict())  # start from f_psi
-        model.causal.requires_grad_(True)
-        for p in list(model.encoders.parameters()) + list(model.policy.parameters()):
-            p.requires_grad_(False)
-        phase2 = _wrap(Phase2(model, sw.marker_loss))
-        opt = torch.optim.AdamW(
-            model.causal.parameters(), lr=config.lr, weight_decay=config.weight_decay
-        )
-        sched = _schedule(opt, config)
-        pool = np.concatenate(
-            [episode_frames(frames.episodes, train_eps), episode_frames(frames.play)]
-        )
-        best = (float("inf"), copy.deepcopy(model.state_dict()))
-        for epoch in range(config.phase2_epochs):
-            model.train()
-            model.encoders.eval()
-            sums = np.zeros(2)
-            batches = _shard(frame_batches(pool, config.batch_windows, rng), rank, world)
-            for idx in batches:
-                s_raw, e_raw = _images(frames, idx, use_mask=False)
-                s_msk, e_msk = _images(frames, idx, use_mask=True)
-                # One shift for y and y', so that they stay pixel-aligned.
-                both = shift(
-                    torch.cat([s_raw, s_msk]),
-                    config.shift_px,
-                    np.random.default_rng(rng.integers(1 << 62)),
-                )
-                s_raw, s_msk = both[: len(idx)], both[len(idx) :]
-                both = shift(
-                    torch.cat([e_raw, e_msk]),
-                    config.shift_px,
-                    np.random.default_rng(rng.integers(1 << 62)),
-                )
-                e_raw, e_msk = both[: len(idx)], both[len(idx) :]
-                with torch.no_grad(), _autocast(config.bf16):
-                    target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
-                with _autocast(config.bf16):
-                    l_causal, l_explicit = phase2(
-                        s_raw, e_raw, target, frames.markers[torch.from_numpy(idx)]
-                    )
-                loss = l_causal + l_explicit
-                if not torch.isfinite(loss):
-                    raise TrainingError(
-                        f"phase 2 loss is {loss.item()} at epoch {epoch}: training diverged"
-                    )
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                nn.utils.clip_grad_norm_(model.causal.parameters(), 1.0)
-                opt.step()
-                sums += (l_causal.item(), l_explicit.item())
-            sched.step()
-            sums = sums / max(1, len(batches))
-            val = (
-                _mean_across_ranks(
-                    validate(model, frames, val_eps, model.causal, False, config.bf16)
-                )
-                if val_eps
-                else float(sums[0])
-            )
-            history.add(
-                epoch=config.epochs + epoch,
-                phase=2,
-                train_policy=float("nan"),
-                train_explicit=_mean_across_ranks(float(sums[1])),
-                train_causal=_mean_across_ranks(float(sums[0])),
-                val_action_mse=val,
-                seconds=time.perf_counter() - t0,
-            )
-            if val < best[0]:
-                best = (val, copy.deepcopy(model.state_dict()))
-            if progress:
-                progress(
-                    "phase 2",
-                    epoch,
-                    config.phase2_epochs,
-                    {"causal": sums[0], "explicit": sums[1], "val": val},
-                )
-        model.load_state_dict(best[1])
-    model.eval()
-    out_meta = {
-        "task": meta.task,
-        "frame_rate_hz": meta.frame_rate_hz,
-        "cameras": {k: v.__dict__ for k, v in meta.cameras.items()},
-        "camera_names": ["static", "ego"],
-        "marker_dim": meta.marker_dim,
-        "marked": list(meta.marked),
-        "relevant": list(meta.relevant),
-        "method": config.method,
-        "history": cfg.history,
-        "dataset": str(data_path),
-        "train_episodes": train_eps,
-        "val_episodes": val_eps,
-        "play_episodes": len(frames.play),
-        "world_size": world,
-    }
-    return TrainResult(
-        model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
+
+def _phase2(
+    model: CivilModel,
+    frames: Frames,
+    train_eps: list[int],
+    val_eps: list[int],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    history: History,
+    progress: Callable[[str, int, int, dict[str, float]], None] | None,
+    t0: float,
+) -> None:
+    """The causal encoders, from f_psi; leaves the best epoch's weights in ``model``."""
+    rank, world = _dist()
+    assert model.causal is not None
+    model.causal.load_state_dict(model.encoders.state_dict())  # start from f_psi
+    model.causal.requires_grad_(True)
+    for p in list(model.encoders.parameters()) + list(model.policy.parameters()):
+        p.requires_grad_(False)
+    pool = np.concatenate([episode_frames(frames.episodes, train_eps), episode_frames(frames.play)])
+    model.encoders.eval()
+    scale = (
+        feature_variance(model.encoders, frames, pool, config.bf16, np.random.default_rng(0))
+        if config.causal_loss == "standardised"
+        else None
     )
+    phase2 = _wrap(Phase2(model, config.switches.marker_loss, scale))
+    opt = torch.optim.AdamW(
+        model.causal.parameters(), lr=config.lr, weight_decay=config.weight_decay
+    )
+    sched = _schedule(opt, config)
+    best = (float("inf"), copy.deepcopy(model.state_dict()))
+    for epoch in range(config.phase2_epochs):
+        model.train()
+        model.encoders.eval()
+        sums = np.zeros(2)
+        batches = _shard(frame_batches(pool, config.batch_windows, rng), rank, world)
+        for idx in batches:
+            s_raw, e_raw = _images(frames, idx, use_mask=False)
+            s_msk, e_msk = _images(frames, idx, use_mask=True)
+            # One shift for y and y', so that they stay pixel-aligned.
+            both = shift(
+                torch.cat([s_raw, s_msk]),
+                config.shift_px,
+                np.random.default_rng(rng.integers(1 << 62)),
+            )
+            s_raw, s_msk = both[: len(idx)], both[len(idx) :]
+            both = shift(
+                torch.cat([e_raw, e_msk]),
+                config.shift_px,
+                np.random.default_rng(rng.integers(1 << 62)),
+            )
+            e_raw, e_msk = both[: len(idx)], both[len(idx) :]
+            with torch.no_grad(), _autocast(config.bf16):
+                target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
+            with _autocast(config.bf16):
+                l_causal, l_explicit = phase2(
+                    s_raw, e_raw, target, frames.markers[torch.from_numpy(idx)]
+                )
+            loss = l_causal + l_explicit
+            if not torch.isfinite(loss):
+                raise TrainingError(
+                    f"phase 2 loss is {loss.item()} at epoch {epoch}: training diverged"
+                )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.causal.parameters(), 1.0)
+            opt.step()
+            sums += (l_causal.item(), l_explicit.item())
+        sched.step()
+        sums = sums / max(1, len(batches))
+        val = (
+            _mean_across_ranks(validate(model, frames, val_eps, model.causal, False, config.bf16))
+            if val_eps
+            else float(sums[0])
+        )
+        history.add(
+            epoch=config.epochs + epoch,
+            phase=2,
+            train_policy=float("nan"),
+            train_explicit=_mean_across_ranks(float(sums[1])),
+            train_causal=_mean_across_ranks(float(sums[0])),
+            val_action_mse=val,
+            seconds=time.perf_counter() - t0,
+        )
+        if val < best[0]:
+            best = (val, copy.deepcopy(model.state_dict()))
+        if progress:
+            progress(
+                "phase 2",
+                epoch,
+                config.phase2_epochs,
+                {"causal": sums[0], "explicit": sums[1], "val": val},
+            )
+    model.load_state_dict(best[1])
 
 
 def _schedule(

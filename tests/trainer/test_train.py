@@ -15,7 +15,12 @@ import torch
 from civil.runtime.model_dir import verify
 from civil.runtime.transport import free_endpoint
 from civil.sim_robot.dataset import DatasetError
-from civil.trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from civil.trainer.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
 from civil.trainer.config import preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
 from civil.trainer.train import train
@@ -278,3 +283,115 @@ def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path)
     assert exported.returncode == 0, exported.stderr[-2000:]
     assert (tmp_path / "light" / "policy.onnx").is_file()
     assert verify(tmp_path / "light")[0].history == 2
+
+
+def test_standardised_causal_loss_weighs_each_feature_by_its_variance() -> None:
+    from civil.trainer.train import causal_loss
+
+    # Two features: one varies 100 times as much as the other, and each is missed by one of
+    # its standard deviations. The paper's loss is all the large one's; the standardised
+    # loss counts both alike.
+    var = torch.tensor([[100.0, 1.0]])
+    target = torch.zeros(8, 2)
+    got = target + var.sqrt()
+    groups = (got, got, got), (target, target, target)
+    plain = causal_loss(*groups, None)
+    std = causal_loss(*groups, (var[0], var[0], var[0]))
+    torch.testing.assert_close(plain, torch.tensor((100.0 + 1.0) / 2))
+    torch.testing.assert_close(std, torch.tensor(1.0))
+    # Only the small feature missed: a hundredth of the paper's loss, half the standardised.
+    small = target.clone()
+    small[:, 1] = 1.0
+    torch.testing.assert_close(causal_loss((small,), (target,), None), torch.tensor(0.5))
+    torch.testing.assert_close(causal_loss((small,), (target,), (var[0],)), torch.tensor(0.5))
+    big = target.clone()
+    big[:, 0] = 10.0
+    torch.testing.assert_close(causal_loss((big,), (target,), None), torch.tensor(50.0))
+    torch.testing.assert_close(causal_loss((big,), (target,), (var[0],)), torch.tensor(0.5))
+
+
+def test_feature_variance_is_per_feature_and_floored(tiny_pick_dataset: Path) -> None:
+    from civil.trainer.data import episode_frames
+    from civil.trainer.model import CivilModel
+    from civil.trainer.train import feature_variance
+
+    cfg = tiny("civil")
+    frames = load_frames(tiny_pick_dataset)
+    model = CivilModel(cfg.model, with_causal=True).eval()
+    with torch.no_grad():  # one implicit feature made constant: its variance is floored
+        model.encoders.static.net.head[-1].weight[cfg.model.marker_dim] = 0.0
+    pool = episode_frames(frames.episodes, [0, 1, 2])
+    var = feature_variance(model.encoders, frames, pool, False, np.random.default_rng(0))
+    dims = (cfg.model.marker_dim, cfg.model.static_implicit_dim, cfg.model.ego_dim)
+    assert tuple(v.shape[0] for v in var) == dims
+    assert all((v > 0).all() for v in var)
+    implicit = var[1]
+    torch.testing.assert_close(implicit[0], 1e-3 * implicit.mean() + 1e-8, rtol=0.05, atol=0)
+
+
+def _civil_train(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "civil.trainer", *args], capture_output=True, text=True
+    )
+
+
+def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
+    tiny_pick_dataset: Path, tmp_path: Path
+) -> None:
+    first, again = tmp_path / "first.pt", tmp_path / "again.pt"
+    data = str(tiny_pick_dataset)
+    common = ["--no-progress", "--threads", "1"]
+    r = _civil_train(data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *common)
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = _civil_train(
+        data,
+        "--phase2-from",
+        str(first),
+        "--causal-loss",
+        "standardised",
+        "--phase2-epochs",
+        "2",
+        "--out",
+        str(again),
+        *common,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = load_checkpoint(first), load_checkpoint(again)
+    assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 2
+    assert (
+        b.config.epochs == a.config.epochs and b.meta["train_episodes"] == a.meta["train_episodes"]
+    )
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    kept = [k for k in sa if not k.startswith("causal.")]
+    assert kept and all(torch.equal(sa[k], sb[k]) for k in kept)  # f_psi, policy, statistics
+    assert any(not torch.equal(sa[k], sb[k]) for k in sa if k.startswith("causal."))
+    # The phase-1 rows of the history are the first model's; phase 2 is new, 2 epochs.
+    assert b.history["phase"] == [1, 1, 2, 2]
+    assert b.history["val_action_mse"][:2] == a.history["val_action_mse"][:2]
+    # What --phase2-from cannot do, each a one-line error.
+    bc = tmp_path / "bc.pt"
+    assert (
+        _civil_train(data, "--method", "bc", "--out", str(bc), "--epochs", "1", *common).returncode
+        == 0
+    )
+    for extra, message in (
+        (["--phase2-from", str(first), "--epochs", "5"], "--epochs cannot change it"),
+        (["--phase2-from", str(first), "--seed", "4"], "trained with --seed 0"),
+        (["--phase2-from", str(bc)], "method bc has no phase 2"),
+        (["--phase2-from", str(tmp_path / "none.pt")], "no such file"),
+    ):
+        r = _civil_train(data, "--out", str(tmp_path / "x.pt"), *extra, *common)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_phase2_from_refuses_a_model_of_other_episodes(tiny_pick_dataset: Path) -> None:
+    from civil.trainer.train import TrainingError
+
+    cfg = replace(tiny("civil", epochs=1, phase2=0), demos=4, play=1)
+    first = train(tiny_pick_dataset, cfg)
+    ck = Checkpoint(first.model, first.config, first.meta, first.history)
+    again = train(tiny_pick_dataset, replace(cfg, phase2_epochs=1), phase1_from=ck)
+    assert again.history["phase"] == [1, 2]
+    with pytest.raises(TrainingError, match="not trained on this dataset's episodes"):
+        train(tiny_pick_dataset, replace(cfg, demos=5, phase2_epochs=1), phase1_from=ck)
