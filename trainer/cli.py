@@ -32,7 +32,15 @@ from civil.trainer.config import (
 )
 
 # What --phase2-from may change; every other recipe option comes from the checkpoint.
-PHASE2_OPTIONS = ("phase2_epochs", "causal_loss", "batch", "threads", "no_bf16", "seed")
+PHASE2_OPTIONS = (
+    "phase2_epochs",
+    "causal_loss",
+    "phase2_policy_weight",
+    "batch",
+    "threads",
+    "no_bf16",
+    "seed",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,6 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CAUSAL_LOSSES,
         help="L_causal: every feature's squared error alike (mse, the preset's), or each "
         "divided by the feature's variance under f_psi (standardised)",
+    )
+    p.add_argument(
+        "--phase2-policy-weight",
+        type=float,
+        help="weight of L_match in phase 2: the frozen policy's output on the causal "
+        "features against its output on f_psi's of the masked images (default 0: the paper's)",
     )
     p.add_argument(
         "--phase2-from",
@@ -145,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["phase2_epochs"] = args.phase2_epochs
         if args.causal_loss is not None:
             overrides["causal_loss"] = args.causal_loss
+        if args.phase2_policy_weight is not None:
+            overrides["phase2_policy_weight"] = args.phase2_policy_weight
         phase1_from = None
         if args.phase2_from is not None:
             phase1_from = load_checkpoint(args.phase2_from)
@@ -214,6 +230,7 @@ def _phase2_config(args: argparse.Namespace, trained: TrainConfig) -> TrainConfi
     for key, value in (
         ("phase2_epochs", args.phase2_epochs),
         ("causal_loss", args.causal_loss),
+        ("phase2_policy_weight", args.phase2_policy_weight),
         ("batch_windows", args.batch),
     ):
         if value is not None:

@@ -176,6 +176,9 @@ class TrainConfig:
     # "standardised": each feature's divided by its variance under f_psi, so that one that
     # varies little, such as the few pixels of a bulb, is not given up (RESULTS.md).
     causal_loss: str = "mse"
+    # Weight of L_match in phase 2 (0: the paper's phase 2): the frozen policy's output on
+    # the causal features of y against its output on f_psi's of y', on demonstration windows.
+    phase2_policy_weight: float = 0.0
 
     def __post_init__(self) -> None:
         MethodSwitches.of(self.method)
@@ -190,6 +193,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.shift_px < 0 or self.lr_halving_epochs < 0 or self.threads < 0:
             raise ValueError("TrainConfig.shift_px, lr_halving_epochs and threads must be >= 0")
+        if not (math.isfinite(self.phase2_policy_weight) and self.phase2_policy_weight >= 0):
+            raise ValueError(
+                f"TrainConfig.phase2_policy_weight must be >= 0, got {self.phase2_policy_weight}"
+            )
         if self.causal_loss not in CAUSAL_LOSSES:
             raise ValueError(
                 f"TrainConfig.causal_loss must be one of {CAUSAL_LOSSES}, got {self.causal_loss!r}"

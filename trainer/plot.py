@@ -19,9 +19,10 @@ def plot_history(history: dict[str, list[float]], path: Path, title: str) -> Non
         ("train_policy", "L_policy (train)"),
         ("train_explicit", "L_explicit (train)"),
         ("train_causal", "L_causal (train)"),
+        ("train_policy_match", "L_match (train)"),
         ("val_action_mse", "action MSE (validation)"),
     ):
-        y = np.asarray(history[key], dtype=float)
+        y = np.asarray(history.get(key, [np.nan] * len(epoch)), dtype=float)
         if np.isfinite(y).any():
             ax.plot(epoch, y, label=label)
     ax.set_yscale("log")

@@ -64,6 +64,7 @@ class History:
     train_policy: list[float] = field(default_factory=list)
     train_explicit: list[float] = field(default_factory=list)
     train_causal: list[float] = field(default_factory=list)
+    train_policy_match: list[float] = field(default_factory=list)
     val_action_mse: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
 
@@ -144,11 +145,16 @@ def explicit_loss(m: CivilModel, explicit: torch.Tensor, markers: torch.Tensor) 
 
 
 class Phase2(nn.Module):
-    """Causal encoders; ``forward`` returns (L_causal, L_explicit).
+    """Causal encoders; ``forward`` returns (L_causal, L_explicit, L_match).
 
     ``scale`` (one tensor per feature group, or None) divides each feature's squared error
     by that feature's variance under f_psi: the standardised L_causal, in which a feature
     that varies little (a bulb of a few pixels) counts as much as one that varies a lot.
+
+    L_match, where ``forward`` is given windows of demonstration frames: the squared
+    difference between what the frozen policy outputs on the causal encoders' features of
+    the unmasked images and on f_psi's of the masked ones. It asks the causal encoders for
+    what the policy reads rather than for every feature alike; it needs no action labels.
     """
 
     def __init__(
@@ -170,11 +176,19 @@ class Phase2(nn.Module):
         ego: torch.Tensor,
         target: tuple[torch.Tensor, ...],
         markers: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        match: tuple[torch.Tensor, ...] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         got = self.causal(static, ego)
         l_causal = causal_loss(got, target, self.scale)
         l_explicit = explicit_loss(self.model, got[0], markers)
-        return l_causal, l_explicit if self.marker_loss else l_explicit.detach() * 0
+        if not self.marker_loss:
+            l_explicit = l_explicit.detach() * 0
+        if match is None:
+            return l_causal, l_explicit, l_causal.detach() * 0
+        static_w, ego_w, want, windows, state = match
+        feats = self.causal(static_w, ego_w)
+        pred = self.model.policy_forward(state, *(f[windows] for f in feats))
+        return l_causal, l_explicit, F.mse_loss(pred.float(), want)
 
 
 def causal_loss(
@@ -377,10 +391,10 @@ def _phase1_of(
             "the checkpoint was not trained on this dataset's episodes "
             f"(task {ck.meta.get('task')!r}, not {task!r}, or another split)"
         )
-    for k, v in ck.history.items():
-        getattr(history, k).extend(
-            x for x, phase in zip(v, ck.history["phase"], strict=True) if phase == 1
-        )
+    phases = ck.history["phase"]
+    for k in history.__dict__:
+        column = ck.history.get(k, [float("nan")] * len(phases))  # older checkpoints
+        getattr(history, k).extend(x for x, ph in zip(column, phases, strict=True) if ph == 1)
     model = ck.model
     if config.bf16:
         model = model.to(memory_format=torch.channels_last)
@@ -448,6 +462,7 @@ def _phase1(
             train_policy=_mean_across_ranks(float(sums[0])),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=float("nan"),
+            train_policy_match=float("nan"),
             val_action_mse=val,
             seconds=time.perf_counter() - t0,
         )
@@ -497,9 +512,21 @@ def _phase2(
     for epoch in range(config.phase2_epochs):
         model.train()
         model.encoders.eval()
-        sums = np.zeros(2)
+        model.policy.eval()  # frozen; L_match compares its outputs without dropout
+        sums = np.zeros(3)
         batches = _shard(frame_batches(pool, config.batch_windows, rng), rank, world)
-        for idx in batches:
+        windowed = (
+            _shard(
+                chunked_batches(
+                    frames, train_eps, model.cfg.history, config.batch_windows, config.chunk, rng
+                ),
+                rank,
+                world,
+            )
+            if config.phase2_policy_weight > 0
+            else []
+        )
+        for step, idx in enumerate(batches):
             s_raw, e_raw = _images(frames, idx, use_mask=False)
             s_msk, e_msk = _images(frames, idx, use_mask=True)
             # One shift for y and y', so that they stay pixel-aligned.
@@ -517,11 +544,16 @@ def _phase2(
             e_raw, e_msk = both[: len(idx)], both[len(idx) :]
             with torch.no_grad(), _autocast(config.bf16):
                 target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
+            match = (
+                _match_inputs(model, frames, windowed[step % len(windowed)], config, rng)
+                if windowed
+                else None
+            )
             with _autocast(config.bf16):
-                l_causal, l_explicit = phase2(
-                    s_raw, e_raw, target, frames.markers[torch.from_numpy(idx)]
+                l_causal, l_explicit, l_match = phase2(
+                    s_raw, e_raw, target, frames.markers[torch.from_numpy(idx)], match
                 )
-            loss = l_causal + l_explicit
+            loss = l_causal + l_explicit + config.phase2_policy_weight * l_match
             if not torch.isfinite(loss):
                 raise TrainingError(
                     f"phase 2 loss is {loss.item()} at epoch {epoch}: training diverged"
@@ -530,7 +562,7 @@ def _phase2(
             loss.backward()
             nn.utils.clip_grad_norm_(model.causal.parameters(), 1.0)
             opt.step()
-            sums += (l_causal.item(), l_explicit.item())
+            sums += (l_causal.item(), l_explicit.item(), l_match.item())
         sched.step()
         sums = sums / max(1, len(batches))
         val = (
@@ -544,6 +576,7 @@ def _phase2(
             train_policy=float("nan"),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=_mean_across_ranks(float(sums[0])),
+            train_policy_match=_mean_across_ranks(float(sums[2])) if windowed else float("nan"),
             val_action_mse=val,
             seconds=time.perf_counter() - t0,
         )
@@ -554,9 +587,34 @@ def _phase2(
                 "phase 2",
                 epoch,
                 config.phase2_epochs,
-                {"causal": sums[0], "explicit": sums[1], "val": val},
+                {"causal": sums[0], "explicit": sums[1], "match": sums[2], "val": val},
             )
     model.load_state_dict(best[1])
+
+
+def _match_inputs(
+    model: CivilModel,
+    frames: Frames,
+    batch: Batch,
+    config: TrainConfig,
+    rng: np.random.Generator,
+) -> tuple[torch.Tensor, ...]:
+    """L_match's inputs for one batch of demonstration windows: the unmasked images
+    (shifted alike with the masked ones), the frozen policy's output on f_psi's features
+    of the masked images, the windows and their states."""
+    s_raw, e_raw = _images(frames, batch.frames, use_mask=False)
+    s_msk, e_msk = _images(frames, batch.frames, use_mask=True)
+    n = len(batch.frames)
+    both = shift(torch.cat([s_raw, s_msk]), config.shift_px, rng)
+    s_raw, s_msk = both[:n], both[n:]
+    both = shift(torch.cat([e_raw, e_msk]), config.shift_px, rng)
+    e_raw, e_msk = both[:n], both[n:]
+    w = torch.from_numpy(batch.windows)
+    state = frames.state[torch.from_numpy(batch.frames)][w]
+    with torch.no_grad(), _autocast(config.bf16):
+        feats = model.encoders(s_msk, e_msk)
+        want = model.policy_forward(state, *(f[w] for f in feats)).float()
+    return s_raw, e_raw, want, w, state
 
 
 def _schedule(

@@ -349,6 +349,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
         str(first),
         "--causal-loss",
         "standardised",
+        "--phase2-policy-weight",
+        "0.5",
         "--phase2-epochs",
         "2",
         "--out",
@@ -358,6 +360,9 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     assert r.returncode == 0, r.stderr[-2000:]
     a, b = load_checkpoint(first), load_checkpoint(again)
     assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 2
+    assert b.config.phase2_policy_weight == 0.5
+    match = b.history["train_policy_match"]
+    assert np.isnan(match[:2]).all() and np.isfinite(match[2:]).all() and min(match[2:]) > 0
     assert (
         b.config.epochs == a.config.epochs and b.meta["train_episodes"] == a.meta["train_episodes"]
     )
@@ -395,3 +400,36 @@ def test_phase2_from_refuses_a_model_of_other_episodes(tiny_pick_dataset: Path) 
     assert again.history["phase"] == [1, 2]
     with pytest.raises(TrainingError, match="not trained on this dataset's episodes"):
         train(tiny_pick_dataset, replace(cfg, demos=5, phase2_epochs=1), phase1_from=ck)
+
+
+def test_policy_match_is_what_the_policy_does_differently(tiny_pick_dataset: Path) -> None:
+    from civil.trainer.data import chunked_batches
+    from civil.trainer.train import Phase2, _match_inputs
+
+    cfg = replace(tiny("civil", epochs=3, phase2=0), shift_px=0, bf16=False)
+    frames = load_frames(tiny_pick_dataset)
+    model = train(tiny_pick_dataset, cfg).model  # a policy that reads the images
+    model.causal.load_state_dict(model.encoders.state_dict())
+    model.causal.requires_grad_(True)  # as phase 2 does
+    batch = chunked_batches(frames, [0], cfg.model.history, 16, 16, np.random.default_rng(0))[0]
+    static_raw, ego_raw, want, w, state = _match_inputs(
+        model, frames, batch, cfg, np.random.default_rng(0)
+    )
+    idx = torch.from_numpy(batch.frames)
+    static_msk = static_raw * frames.static_mask[idx].unsqueeze(-1)
+    ego_msk = ego_raw * frames.ego_mask[idx].unsqueeze(-1)
+    with torch.no_grad():
+        target = model.encoders(static_msk, ego_msk)
+    phase2 = Phase2(model, marker_loss=True)
+    markers = frames.markers[idx]
+    # The causal encoders equal f_psi: on the masked images the policy acts the same.
+    _, _, same = phase2(static_msk, ego_msk, target, markers, (static_msk, ego_msk, want, w, state))
+    assert same.item() == 0.0
+    # On the unmasked images it does not, and L_match's gradient reaches the causal encoders
+    # only (f_psi and the policy stay as phase 1 left them).
+    _, _, diff = phase2(static_raw, ego_raw, target, markers, (static_raw, ego_raw, want, w, state))
+    assert diff.item() > 1e-7  # a tiny policy reads the images a little, but it does
+    model.zero_grad(set_to_none=True)  # training left its last step's gradients
+    diff.backward()
+    assert model.causal.static.net.head[-1].weight.grad.abs().sum() > 0
+    assert model.encoders.static.net.head[-1].weight.grad is None
