@@ -329,6 +329,7 @@ def train(
     sw = config.switches
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
     history = History()
+    run = _Run(frames, train_eps, val_eps, config, rng, history, progress, t0)
     if phase1_from is not None:
         model = _phase1_of(phase1_from, config, meta.task, train_eps, history)
     else:
@@ -338,9 +339,9 @@ def train(
             _load_torchvision(model, init_weights)
         if config.bf16:
             model = model.to(memory_format=torch.channels_last)
-        _phase1(model, frames, train_eps, val_eps, config, rng, history, progress, t0)
+        _phase1(model, run)
     if sw.phase2 and config.phase2_epochs > 0:
-        _phase2(model, frames, train_eps, val_eps, config, rng, history, progress, t0)
+        _phase2(model, run)
     model.eval()
     out_meta = {
         "task": meta.task,
@@ -361,6 +362,47 @@ def train(
     return TrainResult(
         model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
     )
+
+
+@dataclass
+class _Run:
+    """What both phases of one training share."""
+
+    frames: Frames
+    train_eps: list[int]
+    val_eps: list[int]
+    config: TrainConfig
+    rng: np.random.Generator
+    history: History
+    progress: Callable[[str, int, int, dict[str, float]], None] | None
+    t0: float
+
+    def end_epoch(
+        self,
+        model: CivilModel,
+        best: tuple[float, dict],
+        phase: int,
+        epoch: int,
+        shown: dict[str, float],
+        **losses: float,
+    ) -> tuple[float, dict]:
+        """Record an epoch (``shown["val"]`` is its validation action MSE), report it, and
+        return the best (validation MSE, state_dict) so far."""
+        val = shown["val"]
+        first = 0 if phase == 1 else self.config.epochs
+        self.history.add(
+            epoch=first + epoch,
+            phase=phase,
+            val_action_mse=val,
+            seconds=time.perf_counter() - self.t0,
+            **losses,
+        )
+        if val < best[0]:
+            best = (val, copy.deepcopy(model.state_dict()))
+        if self.progress:
+            total = self.config.epochs if phase == 1 else self.config.phase2_epochs
+            self.progress(f"phase {phase}", epoch, total, shown)
+        return best
 
 
 def _load_torchvision(model: CivilModel, init_weights: dict[str, torch.Tensor]) -> None:
@@ -401,42 +443,37 @@ def _phase1_of(
     return model
 
 
-def _phase1(
-    model: CivilModel,
-    frames: Frames,
-    train_eps: list[int],
-    val_eps: list[int],
-    config: TrainConfig,
-    rng: np.random.Generator,
-    history: History,
-    progress: Callable[[str, int, int, dict[str, float]], None] | None,
-    t0: float,
-) -> None:
+def _phase1(model: CivilModel, run: _Run) -> None:
     """f_psi and the policy; leaves the best epoch's weights in ``model``."""
     rank, world = _dist()
-    sw, cfg = config.switches, model.cfg
+    sw, cfg = run.config.switches, model.cfg
     if model.causal is not None:  # unused until phase 2; DDP must not wait for its grads
         model.causal.requires_grad_(False)
-    phase1 = _wrap(Phase1(model, sw.marker_loss, config.detach_explicit and sw.marker_loss))
+    phase1 = _wrap(Phase1(model, sw.marker_loss, run.config.detach_explicit and sw.marker_loss))
     params = list(model.encoders.parameters()) + list(model.policy.parameters())
-    opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    sched = _schedule(opt, config)
+    opt = torch.optim.AdamW(params, lr=run.config.lr, weight_decay=run.config.weight_decay)
+    sched = _schedule(opt, run.config)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
-    for epoch in range(config.epochs):
+    for epoch in range(run.config.epochs):
         model.train()
         batches = _shard(
             chunked_batches(
-                frames, train_eps, cfg.history, config.batch_windows, config.chunk, rng
+                run.frames,
+                run.train_eps,
+                cfg.history,
+                run.config.batch_windows,
+                run.config.chunk,
+                run.rng,
             ),
             rank,
             world,
         )
         sums = np.zeros(2)
         for batch in batches:
-            s, e = _images(frames, batch.frames, sw.masked_phase1)
-            s, e = shift(s, config.shift_px, rng), shift(e, config.shift_px, rng)
-            with _autocast(config.bf16):
-                l_policy, l_explicit = phase1(s, e, batch, frames)
+            s, e = _images(run.frames, batch.frames, sw.masked_phase1)
+            s, e = shift(s, run.config.shift_px, run.rng), shift(e, run.config.shift_px, run.rng)
+            with _autocast(run.config.bf16):
+                l_policy, l_explicit = phase1(s, e, batch, run.frames)
             loss = l_policy + l_explicit
             if not torch.isfinite(loss):
                 raise TrainingError(
@@ -451,44 +488,33 @@ def _phase1(
         sums = sums / max(1, len(batches))
         val = (
             _mean_across_ranks(
-                validate(model, frames, val_eps, model.encoders, sw.masked_phase1, config.bf16)
+                validate(
+                    model,
+                    run.frames,
+                    run.val_eps,
+                    model.encoders,
+                    sw.masked_phase1,
+                    run.config.bf16,
+                )
             )
-            if val_eps
+            if run.val_eps
             else float(sums[0])
         )
-        history.add(
-            epoch=epoch,
-            phase=1,
+        best = run.end_epoch(
+            model,
+            best,
+            1,
+            epoch,
+            {"policy": sums[0], "explicit": sums[1], "val": val},
             train_policy=_mean_across_ranks(float(sums[0])),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=float("nan"),
             train_policy_match=float("nan"),
-            val_action_mse=val,
-            seconds=time.perf_counter() - t0,
         )
-        if val < best[0]:
-            best = (val, copy.deepcopy(model.state_dict()))
-        if progress:
-            progress(
-                "phase 1",
-                epoch,
-                config.epochs,
-                {"policy": sums[0], "explicit": sums[1], "val": val},
-            )
     model.load_state_dict(best[1])
 
 
-def _phase2(
-    model: CivilModel,
-    frames: Frames,
-    train_eps: list[int],
-    val_eps: list[int],
-    config: TrainConfig,
-    rng: np.random.Generator,
-    history: History,
-    progress: Callable[[str, int, int, dict[str, float]], None] | None,
-    t0: float,
-) -> None:
+def _phase2(model: CivilModel, run: _Run) -> None:
     """The causal encoders, from f_psi; leaves the best epoch's weights in ``model``."""
     rank, world = _dist()
     assert model.causal is not None
@@ -496,64 +522,75 @@ def _phase2(
     model.causal.requires_grad_(True)
     for p in list(model.encoders.parameters()) + list(model.policy.parameters()):
         p.requires_grad_(False)
-    pool = np.concatenate([episode_frames(frames.episodes, train_eps), episode_frames(frames.play)])
+    pool = np.concatenate(
+        [episode_frames(run.frames.episodes, run.train_eps), episode_frames(run.frames.play)]
+    )
     model.encoders.eval()
     scale = (
-        feature_variance(model.encoders, frames, pool, config.bf16, np.random.default_rng(0))
-        if config.causal_loss == "standardised"
+        feature_variance(
+            model.encoders, run.frames, pool, run.config.bf16, np.random.default_rng(0)
+        )
+        if run.config.causal_loss == "standardised"
         else None
     )
-    phase2 = _wrap(Phase2(model, config.switches.marker_loss, scale))
+    phase2 = _wrap(Phase2(model, run.config.switches.marker_loss, scale))
     opt = torch.optim.AdamW(
-        model.causal.parameters(), lr=config.lr, weight_decay=config.weight_decay
+        model.causal.parameters(), lr=run.config.lr, weight_decay=run.config.weight_decay
     )
-    sched = _schedule(opt, config)
+    sched = _schedule(opt, run.config)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
-    for epoch in range(config.phase2_epochs):
+    for epoch in range(run.config.phase2_epochs):
         model.train()
         model.encoders.eval()
         model.policy.eval()  # frozen; L_match compares its outputs without dropout
         sums = np.zeros(3)
-        batches = _shard(frame_batches(pool, config.batch_windows, rng), rank, world)
+        batches = _shard(frame_batches(pool, run.config.batch_windows, run.rng), rank, world)
         windowed = (
             _shard(
                 chunked_batches(
-                    frames, train_eps, model.cfg.history, config.batch_windows, config.chunk, rng
+                    run.frames,
+                    run.train_eps,
+                    model.cfg.history,
+                    run.config.batch_windows,
+                    run.config.chunk,
+                    run.rng,
                 ),
                 rank,
                 world,
             )
-            if config.phase2_policy_weight > 0
+            if run.config.phase2_policy_weight > 0
             else []
         )
         for step, idx in enumerate(batches):
-            s_raw, e_raw = _images(frames, idx, use_mask=False)
-            s_msk, e_msk = _images(frames, idx, use_mask=True)
+            s_raw, e_raw = _images(run.frames, idx, use_mask=False)
+            s_msk, e_msk = _images(run.frames, idx, use_mask=True)
             # One shift for y and y', so that they stay pixel-aligned.
             both = shift(
                 torch.cat([s_raw, s_msk]),
-                config.shift_px,
-                np.random.default_rng(rng.integers(1 << 62)),
+                run.config.shift_px,
+                np.random.default_rng(run.rng.integers(1 << 62)),
             )
             s_raw, s_msk = both[: len(idx)], both[len(idx) :]
             both = shift(
                 torch.cat([e_raw, e_msk]),
-                config.shift_px,
-                np.random.default_rng(rng.integers(1 << 62)),
+                run.config.shift_px,
+                np.random.default_rng(run.rng.integers(1 << 62)),
             )
             e_raw, e_msk = both[: len(idx)], both[len(idx) :]
-            with torch.no_grad(), _autocast(config.bf16):
+            with torch.no_grad(), _autocast(run.config.bf16):
                 target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
             match = (
-                _match_inputs(model, frames, windowed[step % len(windowed)], config, rng)
+                _match_inputs(
+                    model, run.frames, windowed[step % len(windowed)], run.config, run.rng
+                )
                 if windowed
                 else None
             )
-            with _autocast(config.bf16):
+            with _autocast(run.config.bf16):
                 l_causal, l_explicit, l_match = phase2(
-                    s_raw, e_raw, target, frames.markers[torch.from_numpy(idx)], match
+                    s_raw, e_raw, target, run.frames.markers[torch.from_numpy(idx)], match
                 )
-            loss = l_causal + l_explicit + config.phase2_policy_weight * l_match
+            loss = l_causal + l_explicit + run.config.phase2_policy_weight * l_match
             if not torch.isfinite(loss):
                 raise TrainingError(
                     f"phase 2 loss is {loss.item()} at epoch {epoch}: training diverged"
@@ -566,29 +603,23 @@ def _phase2(
         sched.step()
         sums = sums / max(1, len(batches))
         val = (
-            _mean_across_ranks(validate(model, frames, val_eps, model.causal, False, config.bf16))
-            if val_eps
+            _mean_across_ranks(
+                validate(model, run.frames, run.val_eps, model.causal, False, run.config.bf16)
+            )
+            if run.val_eps
             else float(sums[0])
         )
-        history.add(
-            epoch=config.epochs + epoch,
-            phase=2,
+        best = run.end_epoch(
+            model,
+            best,
+            2,
+            epoch,
+            {"causal": sums[0], "explicit": sums[1], "match": sums[2], "val": val},
             train_policy=float("nan"),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=_mean_across_ranks(float(sums[0])),
             train_policy_match=_mean_across_ranks(float(sums[2])) if windowed else float("nan"),
-            val_action_mse=val,
-            seconds=time.perf_counter() - t0,
         )
-        if val < best[0]:
-            best = (val, copy.deepcopy(model.state_dict()))
-        if progress:
-            progress(
-                "phase 2",
-                epoch,
-                config.phase2_epochs,
-                {"causal": sums[0], "explicit": sums[1], "match": sums[2], "val": val},
-            )
     model.load_state_dict(best[1])
 
 
