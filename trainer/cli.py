@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--phase2-policy-weight",
         type=float,
         help="weight of L_match in phase 2: the frozen policy's output on the causal "
-        "features against its output on f_psi's of the masked images (default 0: the paper's)",
+        "features against its output on f_psi's of the masked images (default 0: the paper's phase 2)",
     )
     p.add_argument(
         "--phase2-from",

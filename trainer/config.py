@@ -178,6 +178,9 @@ class TrainConfig:
     causal_loss: str = "mse"
     # Weight of L_match in phase 2 (0: the paper's phase 2): the frozen policy's output on
     # the causal features of y against its output on f_psi's of y', on demonstration windows.
+    # At 10 the causal encoders' validation action MSE came to f_psi's, but success on the
+    # test split did not follow (pick 42 + 18, light 3 of 50, against 38 + 19 and 9 with
+    # the paper's phase 2; RESULTS.md): an option, off in both presets.
     phase2_policy_weight: float = 0.0
 
     def __post_init__(self) -> None:

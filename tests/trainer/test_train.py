@@ -433,3 +433,15 @@ def test_policy_match_is_what_the_policy_does_differently(tiny_pick_dataset: Pat
     diff.backward()
     assert model.causal.static.net.head[-1].weight.grad.abs().sum() > 0
     assert model.encoders.static.net.head[-1].weight.grad is None
+
+
+def test_the_phase2_options_refuse_bad_values() -> None:
+    with pytest.raises(ValueError, match="phase2_policy_weight must be >= 0"):
+        preset("fast", "civil", phase2_policy_weight=-1.0)
+    with pytest.raises(ValueError, match="causal_loss must be one of"):
+        preset("fast", "civil", causal_loss="l1")
+    assert (
+        preset("fast", "civil").phase2_policy_weight
+        == preset("paper", "civil").phase2_policy_weight
+        == 0.0
+    )
