@@ -8,6 +8,9 @@ where the marker was seen.
 Phase 2: f_psi frozen; the causal encoders c_lambda learn from unmasked images to give
 the features f_psi gives on masked ones: L_causal = ||f_psi(y') - c_lambda(y)||^2 (plus
 L_explicit on their explicit part, as in the paper), over demonstrations and play data.
+Two options change it (both off in the presets; RESULTS.md, sixth round): the standardised
+L_causal, and L_match, the policy's output on the causal features against its output on
+f_psi's. ``train(..., phase1_from=checkpoint)`` runs phase 2 alone on a trained model.
 The checkpoint kept is the one with the lowest validation action MSE, in phase 2 measured
 through the causal encoders (what the robot will run).
 
