@@ -106,6 +106,21 @@ def _images(frames: Frames, idx: np.ndarray, use_mask: bool) -> tuple[torch.Tens
     return s, e
 
 
+def _paired_images(
+    frames: Frames, idx: np.ndarray, pad: int, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(static y, ego y, static y', ego y'), each camera's y and y' shifted alike so that
+    they stay pixel-aligned."""
+    out = []
+    for raw, msk in zip(
+        _images(frames, idx, use_mask=False), _images(frames, idx, use_mask=True), strict=True
+    ):
+        both = shift(torch.cat([raw, msk]), pad, np.random.default_rng(rng.integers(1 << 62)))
+        out.append((both[: len(idx)], both[len(idx) :]))
+    (s_raw, s_msk), (e_raw, e_msk) = out
+    return s_raw, e_raw, s_msk, e_msk
+
+
 def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
 
@@ -380,6 +395,17 @@ class _Run:
     progress: Callable[[str, int, int, dict[str, float]], None] | None
     t0: float
 
+    def validation(
+        self, model: CivilModel, encoders: Encoders, use_mask: bool, fallback: float
+    ) -> float:
+        """Validation action MSE through ``encoders``, or ``fallback`` without validation
+        episodes."""
+        if not self.val_eps:
+            return fallback
+        return _mean_across_ranks(
+            validate(model, self.frames, self.val_eps, encoders, use_mask, self.config.bf16)
+        )
+
     def end_epoch(
         self,
         model: CivilModel,
@@ -489,20 +515,7 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             sums += (l_policy.item(), l_explicit.item())
         sched.step()
         sums = sums / max(1, len(batches))
-        val = (
-            _mean_across_ranks(
-                validate(
-                    model,
-                    run.frames,
-                    run.val_eps,
-                    model.encoders,
-                    sw.masked_phase1,
-                    run.config.bf16,
-                )
-            )
-            if run.val_eps
-            else float(sums[0])
-        )
+        val = run.validation(model, model.encoders, sw.masked_phase1, float(sums[0]))
         best = run.end_epoch(
             model,
             best,
@@ -565,21 +578,9 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             else []
         )
         for step, idx in enumerate(batches):
-            s_raw, e_raw = _images(run.frames, idx, use_mask=False)
-            s_msk, e_msk = _images(run.frames, idx, use_mask=True)
-            # One shift for y and y', so that they stay pixel-aligned.
-            both = shift(
-                torch.cat([s_raw, s_msk]),
-                run.config.shift_px,
-                np.random.default_rng(run.rng.integers(1 << 62)),
+            s_raw, e_raw, s_msk, e_msk = _paired_images(
+                run.frames, idx, run.config.shift_px, run.rng
             )
-            s_raw, s_msk = both[: len(idx)], both[len(idx) :]
-            both = shift(
-                torch.cat([e_raw, e_msk]),
-                run.config.shift_px,
-                np.random.default_rng(run.rng.integers(1 << 62)),
-            )
-            e_raw, e_msk = both[: len(idx)], both[len(idx) :]
             with torch.no_grad(), _autocast(run.config.bf16):
                 target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
             match = (
@@ -605,13 +606,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             sums += (l_causal.item(), l_explicit.item(), l_match.item())
         sched.step()
         sums = sums / max(1, len(batches))
-        val = (
-            _mean_across_ranks(
-                validate(model, run.frames, run.val_eps, model.causal, False, run.config.bf16)
-            )
-            if run.val_eps
-            else float(sums[0])
-        )
+        val = run.validation(model, model.causal, False, float(sums[0]))
         best = run.end_epoch(
             model,
             best,
@@ -636,13 +631,7 @@ def _match_inputs(
     """L_match's inputs for one batch of demonstration windows: the unmasked images
     (shifted alike with the masked ones), the frozen policy's output on f_psi's features
     of the masked images, the windows and their states."""
-    s_raw, e_raw = _images(frames, batch.frames, use_mask=False)
-    s_msk, e_msk = _images(frames, batch.frames, use_mask=True)
-    n = len(batch.frames)
-    both = shift(torch.cat([s_raw, s_msk]), config.shift_px, rng)
-    s_raw, s_msk = both[:n], both[n:]
-    both = shift(torch.cat([e_raw, e_msk]), config.shift_px, rng)
-    e_raw, e_msk = both[:n], both[n:]
+    s_raw, e_raw, s_msk, e_msk = _paired_images(frames, batch.frames, config.shift_px, rng)
     w = torch.from_numpy(batch.windows)
     state = frames.state[torch.from_numpy(batch.frames)][w]
     with torch.no_grad(), _autocast(config.bf16):
