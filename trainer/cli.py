@@ -56,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--phase2-epochs", type=int)
     p.add_argument("--batch", type=int, help="windows (phase 1) or frames (phase 2) per batch")
+    p.add_argument(
+        "--chunk",
+        type=int,
+        help="consecutive windows of one demonstration per chunk in phase 1 (default: the "
+        "preset's, 16); a batch shows --batch / --chunk demonstrations",
+    )
     p.add_argument("--seed", type=int, help="default 0 (with --phase2-from: the checkpoint's)")
     p.add_argument(
         "--demos",
@@ -139,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--play goes with --demos")
         if args.batch is not None:
             overrides["batch_windows"] = args.batch
+        if args.chunk is not None:
+            overrides["chunk"] = args.chunk
         if args.action_space is not None:
             overrides["action_space"] = args.action_space
         if args.history is not None:

@@ -166,6 +166,8 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             "1",
             "--demos",
             "4",
+            "--chunk",
+            "4",
             "--no-progress",
         ],
         capture_output=True,
@@ -174,7 +176,7 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
     ck = load_checkpoint(out)
-    assert (ck.config.demos, ck.config.play) == (4, 4)
+    assert (ck.config.demos, ck.config.play, ck.config.chunk) == (4, 4, 4)
     assert sorted(ck.meta["train_episodes"] + ck.meta["val_episodes"]) == [0, 1, 2, 3]
     assert ck.meta["play_episodes"] == 2  # the file holds 2
     bad = subprocess.run(
