@@ -3,10 +3,12 @@
     python bench/bench_train.py [--steps 6] [--data data/pick40.hdf5 --full] [--json]
 
 Phase-1 training steps (encoders + policy, forward and backward, AdamW) on batches built
-the way the trainer builds them (128 windows of k+1 = 5 steps in chunks of 16, each frame
-encoded once), for the fast and the paper presets, in bfloat16 autocast with
+the way the trainer builds them (the preset's windows of k+1 = 5 steps in chunks of 16,
+each frame encoded once), for the fast and the paper presets, in bfloat16 autocast with
 channels_last and in plain float32, side by side in one run. Reported: samples (windows)
-per second, median over the timed steps after a warm-up step.
+per second, median over the timed steps after a warm-up step. ``--chunk N ...``: the fast
+preset in bf16 again with chunks of N windows (more demonstrations per batch, more frames
+to encode).
 
 With ``--full``, also the wall time of a whole ``fast`` training (both phases) of the
 ``civil`` method on ``--data``.
@@ -54,8 +56,12 @@ class _Frames:
         self.markers = torch.randn(n, marker_dim, generator=g)
 
 
-def throughput(preset_name: str, bf16: bool, steps: int) -> dict[str, float]:
+def throughput(
+    preset_name: str, bf16: bool, steps: int, chunk: int | None = None
+) -> dict[str, float]:
     cfg = replace(preset(preset_name, "civil"), bf16=bf16)
+    if chunk is not None:
+        cfg = replace(cfg, chunk=chunk)
     model = CivilModel(cfg.model, with_causal=False)
     if bf16:
         model = model.to(memory_format=torch.channels_last)
@@ -98,6 +104,13 @@ def main() -> None:
     p.add_argument(
         "--full", action="store_true", help="also time a whole fast civil training on --data"
     )
+    p.add_argument(
+        "--chunk",
+        type=int,
+        nargs="*",
+        default=[4],
+        help="also the fast preset in bf16 with these chunk sizes (civil-train --chunk)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     results: dict[str, dict[str, float]] = {}
@@ -107,6 +120,9 @@ def main() -> None:
             results[key] = throughput(
                 name, bf16, args.steps if name == "fast" else max(2, args.steps // 2)
             )
+            if name == "fast" and bf16:
+                for chunk in args.chunk:
+                    results[f"{key} chunk {chunk}"] = throughput(name, bf16, args.steps, chunk)
     print(f"{'configuration':<32}{'samples/s':>12}{'frames/s':>12}{'step (s)':>12}")
     for k, v in results.items():
         print(
@@ -118,6 +134,12 @@ def main() -> None:
             / results[f"{name} float32"]["samples_per_s"]
         )
         print(f"{name}: bf16 is {ratio:.2f}x float32")
+    for chunk in args.chunk:
+        ratio = (
+            results["fast bf16+channels_last"]["step_s_median"]
+            / results[f"fast bf16+channels_last chunk {chunk}"]["step_s_median"]
+        )
+        print(f"fast bf16: a step with chunks of {chunk} runs at {ratio:.2f}x the preset's speed")
     out: dict = {"throughput": results}
     if args.full:
         if args.data is None:
