@@ -3,8 +3,8 @@
     python bench/bench_train.py [--steps 6] [--data data/pick40.hdf5 --full] [--json]
 
 Phase-1 training steps (encoders + policy, forward and backward, AdamW) on batches built
-the way the trainer builds them (the preset's windows of k+1 = 5 steps in chunks of 16,
-each frame encoded once), for the fast and the paper presets, in bfloat16 autocast with
+the way the trainer builds them (the preset's windows of k+1 = 5 steps in the preset's
+chunks, each frame encoded once), for the fast and the paper presets, in bfloat16 autocast with
 channels_last and in plain float32, side by side in one run. Reported: samples (windows)
 per second, median over the timed steps after a warm-up step. ``--chunk N ...``: the fast
 preset in bf16 again with chunks of N windows (more demonstrations per batch, more frames
@@ -108,8 +108,9 @@ def main() -> None:
         "--chunk",
         type=int,
         nargs="*",
-        default=[4],
-        help="also the fast preset in bf16 with these chunk sizes (civil-train --chunk)",
+        default=[16],
+        help="also the fast preset in bf16 with these chunk sizes (civil-train --chunk; "
+        "default 16, the preset's before the seventh round)",
     )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()

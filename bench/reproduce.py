@@ -14,8 +14,9 @@ preset, exports, and evaluates with ``civil-eval`` on the test split, seen and u
 regions reported apart. Every step is the project's own command line, run as a subprocess.
 
 ``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
-(``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule in
-``recipe.json`` and refuses another one, so a resumed folder never mixes schedules.
+(``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
+the preset's batching, ``chunk``) in ``recipe.json`` and refuses another one, so a
+resumed folder never mixes schedules.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
@@ -35,6 +36,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from civil.trainer.config import TrainConfig
 
 METHODS = ("civil", "bc", "explicit", "implicit")
 TASKS = ("pick", "light", "stack")
@@ -349,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.epochs is not None and args.epochs < 1:
         p.error("--epochs must be >= 1")
     if not args.report_only:
-        problem = check_recipe(args.out, {"epochs": args.epochs})
+        problem = check_recipe(args.out, {"epochs": args.epochs, "chunk": TrainConfig().chunk})
         if problem:
             p.error(problem)
         steps = Steps(args.out, args.dry_run)

@@ -155,7 +155,11 @@ class TrainConfig:
     # at 128 phase 2 got 24 steps an epoch and its causal encoders missed the block by
     # 54 mm (median); at 32, 9 mm, in the same time (docs/RESULTS.md).
     batch_windows: int = 32
-    chunk: int = 16  # consecutive windows per chunk; frames are encoded once per chunk
+    # Consecutive windows of one demonstration per chunk (frames are encoded once per chunk),
+    # so a batch shows batch_windows / chunk demonstrations. With 2 (chunks of 16), phase 1's
+    # explicit features stayed 42 mm from light's two buttons on their own training frames;
+    # with 8, 10 mm, at 1.5x the time per step (docs/RESULTS.md, seventh round).
+    chunk: int = 4
     lr: float = 1e-3
     lr_halving_epochs: int = 20  # halve the learning rate every this many epochs (0: never)
     weight_decay: float = 1e-4
@@ -243,6 +247,7 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
             epochs=500,
             phase2_epochs=500,
             batch_windows=128,
+            chunk=16,  # 8 demonstrations per batch, as the fast preset's 32 / 4
             lr=1e-4,
             lr_halving_epochs=100,
             weight_decay=0.0,

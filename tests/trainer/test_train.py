@@ -167,7 +167,7 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             "--demos",
             "4",
             "--chunk",
-            "4",
+            "2",
             "--no-progress",
         ],
         capture_output=True,
@@ -176,7 +176,7 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
     ck = load_checkpoint(out)
-    assert (ck.config.demos, ck.config.play, ck.config.chunk) == (4, 4, 4)
+    assert (ck.config.demos, ck.config.play, ck.config.chunk) == (4, 4, 2)
     assert sorted(ck.meta["train_episodes"] + ck.meta["val_episodes"]) == [0, 1, 2, 3]
     assert ck.meta["play_episodes"] == 2  # the file holds 2
     bad = subprocess.run(
@@ -252,6 +252,28 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
     assert preset("fast", "civil").detach_explicit
     assert not preset("paper", "civil").detach_explicit
+
+
+def test_a_phase1_batch_shows_eight_demonstrations_in_both_presets(tiny_pick_dataset: Path) -> None:
+    """L_explicit needs many scenes per step: with 2 it did not fit two markers."""
+    from civil.trainer.data import chunked_batches
+
+    for name in ("fast", "paper"):
+        cfg = preset(name, "civil")
+        assert cfg.batch_windows // cfg.chunk == 8
+    frames = load_frames(tiny_pick_dataset)
+    starts = [s for s, _ in frames.episodes]
+    episodes = list(range(len(starts)))
+    cfg = preset("fast", "civil")
+
+    def scenes_per_batch(chunk: int) -> list[int]:
+        batches = chunked_batches(
+            frames, episodes, cfg.model.history, cfg.batch_windows, chunk, np.random.default_rng(0)
+        )
+        return [len(set(np.searchsorted(starts, b.frames, "right") - 1)) for b in batches]
+
+    assert max(scenes_per_batch(16)) <= 2
+    assert np.mean(scenes_per_batch(cfg.chunk)) > 3
 
 
 def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path) -> None:
