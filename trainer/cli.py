@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk",
         type=int,
         help="consecutive windows of one demonstration per chunk in phase 1 (default: the "
-        "preset's, 16); a batch shows --batch / --chunk demonstrations",
+        "preset's, fast 4, paper 16); a batch shows --batch / --chunk demonstrations",
     )
     p.add_argument("--seed", type=int, help="default 0 (with --phase2-from: the checkpoint's)")
     p.add_argument(
