@@ -3,7 +3,7 @@
     python bench/reproduce.py [--out runs/reproduce] [--tasks pick light stack]
                               [--demos 10 20 40] [--seeds 0 1 2]
                               [--methods civil bc explicit implicit] [--episodes 50]
-                              [--epochs N]
+                              [--epochs N] [--threads N]
     python bench/reproduce.py --report-only [--out runs/reproduce]
 
 For each task and seed it collects the largest number of demonstrations asked for (with as
@@ -16,7 +16,8 @@ regions reported apart. Every step is the project's own command line, run as a s
 ``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
 the preset's batching, ``chunk``) in ``recipe.json`` and refuses another one, so a
-resumed folder never mixes schedules.
+resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
+changes the speed, not the schedule, and is not recorded.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
@@ -153,7 +154,12 @@ def check_recipe(out: Path, recipe: dict) -> str | None:
 
 
 def one_run(
-    steps: Steps, run: Run, data: Path, episodes: int, epochs: int | None = None
+    steps: Steps,
+    run: Run,
+    data: Path,
+    episodes: int,
+    epochs: int | None = None,
+    threads: int | None = None,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -180,6 +186,7 @@ def one_run(
             str(ckpt),
             "--no-progress",
             *([] if epochs is None else ["--epochs", str(epochs)]),
+            *([] if threads is None else ["--threads", str(threads)]),
         ],
     )
     ok = ok and steps.run(
@@ -344,6 +351,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--episodes", type=int, default=50, help="test episodes per evaluation")
     p.add_argument("--epochs", type=int, help="phase-1 epochs of every run (default: the preset's)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads of each training (default: torch's choice; 1 when two reproductions"
+        " share a 2-core machine, where two trainings of 2 threads each lose much to contention)",
+    )
     p.add_argument("--report-only", action="store_true", help="summarise finished runs only")
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
     args = p.parse_args(argv)
@@ -351,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--demos must be >= 2 (one episode is held out) and --episodes >= 1")
     if args.epochs is not None and args.epochs < 1:
         p.error("--epochs must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        p.error("--threads must be >= 1")
     if not args.report_only:
         problem = check_recipe(args.out, {"epochs": args.epochs, "chunk": TrainConfig().chunk})
         if problem:
@@ -371,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
             if data is None:
                 failed += 1
                 continue
-            failed += one_run(steps, run, data, args.episodes, args.epochs) is None
+            failed += one_run(steps, run, data, args.episodes, args.epochs, args.threads) is None
         if failed:
             print(
                 f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",

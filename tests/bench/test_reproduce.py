@@ -93,3 +93,6 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     log = (out / "reproduce.log").read_text()
     assert "would run civil-train" in log and "--demos 40 --seed 0" in log
     assert log.rstrip().endswith("--epochs 150")
+    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, threads=1) is None
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert last.endswith("--no-progress --threads 1") and "--epochs" not in last
