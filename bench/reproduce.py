@@ -283,8 +283,10 @@ def table(summary: list[dict]) -> str:
 
 
 def figure(summary: list[dict], path: Path) -> None:
-    """Success on unseen (solid) and seen (dashed) target regions against the number of
-    demonstrations, one panel per task, one colour per method, bars = spread over seeds."""
+    """Success on unseen (filled circles, solid) and seen (open squares, dashed) target
+    regions against the number of demonstrations, one panel per task, one colour per
+    method (nudged apart along x so that equal values stay visible), bars = spread over
+    seeds; one legend for all panels."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -294,38 +296,40 @@ def figure(summary: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(4.2 * max(1, len(tasks)), 3.6))
     axes = [axes] if len(tasks) <= 1 else list(axes)
     colours = dict(zip(METHODS, ("tab:orange", "tab:blue", "tab:green", "tab:purple"), strict=True))
+    styles = (("unseen_success_rate", "-o", None), ("seen_success_rate", "--s", "none"))
+    legend: dict[str, object] = {}
+    counts = sorted({e["demos"] for e in summary})
     for ax, task in zip(axes, tasks, strict=False):
-        for method in METHODS:
+        for i, method in enumerate(METHODS):
             es = sorted(
                 (e for e in summary if e["task"] == task and e["method"] == method),
                 key=lambda e: e["demos"],
             )
             if not es:
                 continue
-            n = [e["demos"] for e in es]
-            for key, style in (("unseen_success_rate", "-"), ("seen_success_rate", "--")):
-                m = [e[key] for e in es]
-                s = [
-                    0.0
-                    if math.isnan(e[key.replace("rate", "std")])
-                    else e[key.replace("rate", "std")]
-                    for e in es
-                ]
-                ax.errorbar(
+            n = [e["demos"] + 0.6 * (i - 1.5) for e in es]
+            for key, fmt, face in styles:
+                std = key.replace("rate", "std")
+                handle = ax.errorbar(
                     n,
-                    m,
-                    yerr=s,
-                    fmt=style + "o",
+                    [e[key] for e in es],
+                    yerr=[0.0 if math.isnan(e[std]) else e[std] for e in es],
+                    fmt=fmt,
                     color=colours[method],
+                    markerfacecolor=face,
                     capsize=3,
-                    label=f"{method} ({'unseen' if style == '-' else 'seen'})",
                 )
+                legend.setdefault(f"{method} ({key.split('_')[0]})", handle)
         ax.set_title(task)
+        ax.set_xticks(counts)
+        ax.set_xlim(min(counts) - 5, max(counts) + 5)
         ax.set_xlabel("demonstrations")
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("success rate (test split)")
-    axes[-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    axes[-1].legend(
+        legend.values(), legend.keys(), fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5)
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
