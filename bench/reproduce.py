@@ -17,7 +17,8 @@ regions reported apart. Every step is the project's own command line, run as a s
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
 the preset's batching, ``chunk``) in ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
-changes the speed, not the schedule, and is not recorded.
+changes the speed, not the schedule, and is not recorded. Two reproductions side by side
+must not share a (task, seed): both would collect into that seed's one dataset file.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
