@@ -308,7 +308,7 @@ def figure(summary: list[dict], path: Path) -> None:
             )
             if not es:
                 continue
-            n = [e["demos"] + 0.6 * (i - 1.5) for e in es]
+            n = [e["demos"] + 0.6 * (i - (len(METHODS) - 1) / 2) for e in es]
             for key, fmt, face in styles:
                 std = key.replace("rate", "std")
                 handle = ax.errorbar(
