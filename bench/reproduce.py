@@ -17,8 +17,9 @@ regions reported apart. Every step is the project's own command line, run as a s
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
 the preset's batching, ``chunk``) in ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
-changes the speed, not the schedule, and is not recorded. Two reproductions side by side
-must not share a (task, seed): both would collect into that seed's one dataset file.
+changes the speed, not the schedule, and is not recorded. Reproductions side by side may
+share a (task, seed): the collection of a seed's dataset holds a lock on it
+(``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
@@ -30,6 +31,8 @@ whatever runs have finished) a table of mean and spread over seeds, ``summary.js
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import math
 import os
@@ -110,11 +113,23 @@ class Steps:
         return True
 
 
+@contextlib.contextmanager
+def _locked(path: Path):
+    """Hold an exclusive lock on ``path`` (created if missing) for the ``with`` block."""
+    with path.open("a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path | None:
     """The dataset of one task and seed, collected (or completed) once per invocation.
 
     ``civil-collect --append`` records only the episodes a file still lacks and finishes it,
-    so it also completes a file an interrupted collection left behind.
+    so it also completes a file an interrupted collection left behind. The collection holds
+    a lock beside the file: another reproduction reaching the same seed waits for it.
     """
     path = steps.out / task / f"seed{seed}-data.hdf5"
     if (task, seed) in ready:
@@ -135,7 +150,9 @@ def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path 
         "--append",
         "--no-progress",
     ]
-    if not steps.run(f"collect {task} seed={seed} ({demos} demos + {demos} play)", None, argv):
+    with _locked(path.with_name(path.name + ".lock")):
+        ok = steps.run(f"collect {task} seed={seed} ({demos} demos + {demos} play)", None, argv)
+    if not ok:
         return None
     ready.add((task, seed))
     return path

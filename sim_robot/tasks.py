@@ -11,8 +11,9 @@ Every scenario records whether its target lies in a region seen in training.
   only green thing) is the easier cue to where the hand goes in training: colour alone does
   not find the red block, its shape does.
 - ``light``: press the green button if the light is on, the blue one if it is off. Train:
-  a toy block's colour tracks the light, each button on its own side. Test: the toy
-  block's colour is random, the buttons anywhere.
+  a toy block's colour tracks the light, one button on each side of the table (which side
+  is drawn per scenario, so a side never names a button). Test: the toy block's colour is
+  random, the buttons anywhere.
 - ``stack``: the red block starts in the gripper; put it on the blue block if the light is
   on, on the pink one if off. Train: the toy block's colour tracks the light, blocks in
   the middle rows. Test: random colour, blocks anywhere.
@@ -82,10 +83,7 @@ class Region:
 TABLE = Region(x=(0.40, 0.64), y=(-0.25, 0.25))
 PICK_SEEN = (Region(x=(0.40, 0.55), y=(0.12, 0.25)), Region(x=(0.40, 0.55), y=(-0.25, -0.12)))
 PICK_OFFSET = (0.10, 0.0)  # the green block's offset from the red block in training
-LIGHT_SEEN = {
-    "green button": Region(x=(0.42, 0.58), y=(0.08, 0.25)),
-    "blue button": Region(x=(0.42, 0.58), y=(-0.25, -0.08)),
-}
+LIGHT_SEEN = (Region(x=(0.42, 0.58), y=(0.08, 0.25)), Region(x=(0.42, 0.58), y=(-0.25, -0.08)))
 STACK_SEEN = Region(x=(0.45, 0.57), y=(-0.22, 0.22))
 
 
@@ -366,8 +364,9 @@ def _light(split: str, seed: int, rng: np.random.Generator) -> Scenario:
     place = _Placer(rng)
     place.take(LAMP_XY)
     if split == "train":
-        green = place.sample(LIGHT_SEEN["green button"])
-        blue = place.sample(LIGHT_SEEN["blue button"])
+        green_side = int(rng.integers(2))
+        green = place.sample(LIGHT_SEEN[green_side])
+        blue = place.sample(LIGHT_SEEN[1 - green_side])
     else:
         green = place.sample(gap=0.14)
         blue = place.sample(gap=0.14)
@@ -387,7 +386,7 @@ def _light(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         scene=Scene(objects=objects, name=f"light-{split}-{seed}"),
         light_on=light_on,
         target=target,
-        seen=LIGHT_SEEN[target].contains(target_xy),
+        seen=any(r.contains(target_xy) for r in LIGHT_SEEN),
         marked=("green button", "blue button"),
         prompts=LIGHT_PROMPTS[int(rng.integers(len(LIGHT_PROMPTS)))],
     )

@@ -31,6 +31,30 @@ def test_a_step_runs_once_and_is_skipped_when_its_output_exists(reproduce, tmp_p
     assert "done before" in log and "FAILED (exit 1): civil-eval: no such model" in log
 
 
+def test_a_seeds_collection_waits_for_another_holding_its_lock(reproduce, tmp_path: Path) -> None:
+    import fcntl
+    import threading
+
+    steps = reproduce.Steps(tmp_path, dry_run=True)
+    lock = tmp_path / "pick" / "seed3-data.hdf5.lock"
+    lock.parent.mkdir(parents=True)
+    done = threading.Event()
+    with lock.open("a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        worker = threading.Thread(
+            target=lambda: (reproduce.dataset(steps, "pick", 3, 4, set()), done.set())
+        )
+        worker.start()
+        assert not done.wait(0.5)  # held by "another reproduction": the collection waits
+        fcntl.flock(held, fcntl.LOCK_UN)
+    assert done.wait(10)
+    worker.join()
+    assert (
+        "collect pick seed=3 (4 demos + 4 play): would run civil-collect"
+        in (tmp_path / "reproduce.log").read_text()
+    )
+
+
 def _result(out: Path, task: str, demos: int, seed: int, method: str, unseen: float) -> None:
     folder = out / task / f"demos{demos}" / f"seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)

@@ -81,6 +81,21 @@ def test_toy_colour_tracks_the_light_in_train_only(task: str) -> None:
     assert all(s.target == target[s.light_on] for s in train + test)
 
 
+def test_light_buttons_take_either_side_in_train_and_anywhere_in_test() -> None:
+    """In training one button stands on each side, the side drawn per scenario: where a
+    button stands never says which one it is, only its colour does."""
+    train = scenario_set("light", "train", 0, 60)
+    green_left = [_pos(s, "green button")[1] > 0 for s in train]
+    for s in train:
+        green, blue = _pos(s, "green button"), _pos(s, "blue button")
+        assert green[1] * blue[1] < 0 and min(abs(green[1]), abs(blue[1])) >= 0.08
+        assert s.seen
+    assert 0.25 < np.mean(green_left) < 0.75
+    test = scenario_set("light", "test", 0, 60)
+    assert 0 < sum(s.seen for s in test) < len(test)
+    assert any(abs(_pos(s, s.target)[1]) < 0.08 for s in test if not s.seen)
+
+
 def test_objects_never_overlap() -> None:
     for task in TASKS:
         for s in scenario_set(task, "test", 0, 30):
