@@ -17,7 +17,9 @@ regions reported apart. Every step is the project's own command line, run as a s
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
 the preset's batching, ``chunk``) in ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
-changes the speed, not the schedule, and is not recorded. Reproductions side by side may
+changes the speed, not the schedule, and is not recorded. ``--first-window-weight`` weighs
+each demonstration's first window in L_policy for every method (``civil-train
+--first-window-weight``) and is recorded in the recipe. Reproductions side by side may
 share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
@@ -178,6 +180,7 @@ def one_run(
     episodes: int,
     epochs: int | None = None,
     threads: int | None = None,
+    first_window_weight: float | None = None,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -205,6 +208,11 @@ def one_run(
             "--no-progress",
             *([] if epochs is None else ["--epochs", str(epochs)]),
             *([] if threads is None else ["--threads", str(threads)]),
+            *(
+                []
+                if first_window_weight is None
+                else ["--first-window-weight", str(first_window_weight)]
+            ),
         ],
     )
     ok = ok and steps.run(
@@ -379,6 +387,12 @@ def main(argv: list[str] | None = None) -> int:
         help="torch threads of each training (default: torch's choice; 1 when two reproductions"
         " share a 2-core machine, where two trainings of 2 threads each lose much to contention)",
     )
+    p.add_argument(
+        "--first-window-weight",
+        type=float,
+        help="weight in L_policy of each demonstration's first window, for every method "
+        "(civil-train --first-window-weight; recorded in the recipe)",
+    )
     p.add_argument("--report-only", action="store_true", help="summarise finished runs only")
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
     args = p.parse_args(argv)
@@ -388,8 +402,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--epochs must be >= 1")
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be >= 1")
+    if args.first_window_weight is not None and not (
+        math.isfinite(args.first_window_weight) and args.first_window_weight > 0
+    ):
+        p.error("--first-window-weight must be a positive number")
     if not args.report_only:
-        problem = check_recipe(args.out, {"epochs": args.epochs, "chunk": TrainConfig().chunk})
+        recipe = {"epochs": args.epochs, "chunk": TrainConfig().chunk}
+        if args.first_window_weight is not None:  # older folders' recipes lack it
+            recipe["first_window_weight"] = args.first_window_weight
+        problem = check_recipe(args.out, recipe)
         if problem:
             p.error(problem)
         steps = Steps(args.out, args.dry_run)
@@ -408,7 +429,18 @@ def main(argv: list[str] | None = None) -> int:
             if data is None:
                 failed += 1
                 continue
-            failed += one_run(steps, run, data, args.episodes, args.epochs, args.threads) is None
+            failed += (
+                one_run(
+                    steps,
+                    run,
+                    data,
+                    args.episodes,
+                    args.epochs,
+                    args.threads,
+                    args.first_window_weight,
+                )
+                is None
+            )
         if failed:
             print(
                 f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",

@@ -109,6 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
         "features against its output on f_psi's of the masked images (default 0: the paper's phase 2)",
     )
     p.add_argument(
+        "--first-window-weight",
+        type=float,
+        help="weight in L_policy of each demonstration's first window, where only the "
+        "images say where to go (default 1: every window alike)",
+    )
+    p.add_argument(
         "--phase2-from",
         type=Path,
         help="a trained civil/implicit checkpoint: keep its phase 1, train the causal encoders anew",
@@ -169,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["causal_loss"] = args.causal_loss
         if args.phase2_policy_weight is not None:
             overrides["phase2_policy_weight"] = args.phase2_policy_weight
+        if args.first_window_weight is not None:
+            overrides["first_window_weight"] = args.first_window_weight
         phase1_from = None
         if args.phase2_from is not None:
             phase1_from = load_checkpoint(args.phase2_from)

@@ -186,6 +186,13 @@ class TrainConfig:
     # test split did not follow (pick 42 + 18, light 3 of 50, against 38 + 19 and 9 with
     # the paper's phase 2; RESULTS.md): an option, off in both presets.
     phase2_policy_weight: float = 0.0
+    # Weight in L_policy of each demonstration's first window (the others weigh 1), for
+    # every method alike. At the first step the robot stands in its home pose in every
+    # demonstration, so only the images say where to go; from the second step on the
+    # hand's own motion says it, and a policy fits every later window without reading the
+    # images. On light, at weight 1, the first step stayed at chance after 150 epochs
+    # (RESULTS.md, tenth round).
+    first_window_weight: float = 1.0
 
     def __post_init__(self) -> None:
         MethodSwitches.of(self.method)
@@ -203,6 +210,10 @@ class TrainConfig:
         if not (math.isfinite(self.phase2_policy_weight) and self.phase2_policy_weight >= 0):
             raise ValueError(
                 f"TrainConfig.phase2_policy_weight must be >= 0, got {self.phase2_policy_weight}"
+            )
+        if not (math.isfinite(self.first_window_weight) and self.first_window_weight > 0):
+            raise ValueError(
+                f"TrainConfig.first_window_weight must be a positive number, got {self.first_window_weight}"
             )
         if self.causal_loss not in CAUSAL_LOSSES:
             raise ValueError(

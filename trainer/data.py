@@ -185,6 +185,13 @@ def windows(frames: Frames, episodes: list[int], history: int) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, history + 1), dtype=np.int64)
 
 
+def first_frames(frames: Frames) -> np.ndarray:
+    """(F,) bool: whether each frame is the first of a demonstration."""
+    out = np.zeros(len(frames.state), dtype=bool)
+    out[[start for start, _ in frames.episodes]] = True
+    return out
+
+
 @dataclass(frozen=True)
 class Batch:
     frames: np.ndarray  # (F_b,) global frame indices to encode, each once

@@ -42,6 +42,7 @@ from civil.trainer.data import (
     Normalisation,
     chunked_batches,
     episode_frames,
+    first_frames,
     frame_batches,
     load_frames,
     make_batch,
@@ -68,6 +69,7 @@ class History:
     train_explicit: list[float] = field(default_factory=list)
     train_causal: list[float] = field(default_factory=list)
     train_policy_match: list[float] = field(default_factory=list)
+    train_policy_first: list[float] = field(default_factory=list)  # demos' first windows
     val_action_mse: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
 
@@ -129,17 +131,32 @@ def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
 
 
 class Phase1(nn.Module):
-    """Encoders + policy; ``forward`` returns (L_policy, L_explicit)."""
+    """Encoders + policy; ``forward`` returns (L_policy, L_explicit, first-window MSE).
 
-    def __init__(self, model: CivilModel, marker_loss: bool, detach_explicit: bool = False) -> None:
+    L_policy weighs each window's squared error by ``first_weight`` where the window is a
+    demonstration's first (``is_first``, per frame of the dataset) and by 1 elsewhere, over
+    the sum of the weights. The third output is the unweighted MSE of the batch's first
+    windows (NaN without one), detached, for the history.
+    """
+
+    def __init__(
+        self,
+        model: CivilModel,
+        marker_loss: bool,
+        detach_explicit: bool = False,
+        is_first: np.ndarray | None = None,
+        first_weight: float = 1.0,
+    ) -> None:
         super().__init__()
         self.model = model
         self.marker_loss = marker_loss
         self.detach_explicit = detach_explicit
+        self.is_first = is_first
+        self.first_weight = first_weight
 
     def forward(
         self, static: torch.Tensor, ego: torch.Tensor, batch: Batch, frames: Frames
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         m = self.model
         explicit, implicit, ego_f = m.encoders(static, ego)  # (F_b, *)
         w = torch.from_numpy(batch.windows)
@@ -148,9 +165,20 @@ class Phase1(nn.Module):
         pred = m.policy_forward(state, to_policy[w], implicit[w], ego_f[w])
         last = torch.from_numpy(batch.targets)
         target = m.policy_target(frames.state[last], frames.actions[last])
-        l_policy = F.mse_loss(pred.float(), target)
+        per_window = ((pred.float() - target) ** 2).mean(dim=1)
+        if self.is_first is None:
+            first = torch.zeros_like(per_window, dtype=torch.bool)
+        else:
+            first = torch.from_numpy(self.is_first[batch.targets])
+        weight = torch.where(first, self.first_weight, 1.0)
+        l_policy = (per_window * weight).sum() / weight.sum()
+        l_first = (
+            per_window[first].mean().detach()
+            if first.any()
+            else per_window.new_tensor(float("nan"))
+        )
         l_explicit = explicit_loss(m, explicit, frames.markers[torch.from_numpy(batch.frames)])
-        return l_policy, l_explicit if self.marker_loss else l_explicit.detach() * 0
+        return l_policy, l_explicit if self.marker_loss else l_explicit.detach() * 0, l_first
 
 
 def explicit_loss(m: CivilModel, explicit: torch.Tensor, markers: torch.Tensor) -> torch.Tensor:
@@ -478,7 +506,15 @@ def _phase1(model: CivilModel, run: _Run) -> None:
     sw, cfg = run.config.switches, model.cfg
     if model.causal is not None:  # unused until phase 2; DDP must not wait for its grads
         model.causal.requires_grad_(False)
-    phase1 = _wrap(Phase1(model, sw.marker_loss, run.config.detach_explicit and sw.marker_loss))
+    phase1 = _wrap(
+        Phase1(
+            model,
+            sw.marker_loss,
+            run.config.detach_explicit and sw.marker_loss,
+            first_frames(run.frames),
+            run.config.first_window_weight,
+        )
+    )
     params = list(model.encoders.parameters()) + list(model.policy.parameters())
     opt = torch.optim.AdamW(params, lr=run.config.lr, weight_decay=run.config.weight_decay)
     sched = _schedule(opt, run.config)
@@ -497,12 +533,12 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             rank,
             world,
         )
-        sums = np.zeros(2)
+        sums, firsts = np.zeros(2), []
         for batch in batches:
             s, e = _images(run.frames, batch.frames, sw.masked_phase1)
             s, e = shift(s, run.config.shift_px, run.rng), shift(e, run.config.shift_px, run.rng)
             with _autocast(run.config.bf16):
-                l_policy, l_explicit = phase1(s, e, batch, run.frames)
+                l_policy, l_explicit, l_first = phase1(s, e, batch, run.frames)
             loss = l_policy + l_explicit
             if not torch.isfinite(loss):
                 raise TrainingError(
@@ -513,6 +549,8 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
             sums += (l_policy.item(), l_explicit.item())
+            if torch.isfinite(l_first):
+                firsts.append(l_first.item())
         sched.step()
         sums = sums / max(1, len(batches))
         val = run.validation(model, model.encoders, sw.masked_phase1, float(sums[0]))
@@ -526,6 +564,9 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=float("nan"),
             train_policy_match=float("nan"),
+            train_policy_first=_mean_across_ranks(
+                float(np.mean(firsts)) if firsts else float("nan")
+            ),
         )
     model.load_state_dict(best[1])
 
@@ -617,6 +658,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=_mean_across_ranks(float(sums[0])),
             train_policy_match=_mean_across_ranks(float(sums[2])) if windowed else float("nan"),
+            train_policy_first=float("nan"),
         )
     model.load_state_dict(best[1])
 

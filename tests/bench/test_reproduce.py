@@ -120,3 +120,20 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, threads=1) is None
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --threads 1") and "--epochs" not in last
+    assert (
+        reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, first_window_weight=10.0) is None
+    )
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert last.endswith("--no-progress --first-window-weight 10.0")
+    weighted = tmp_path / "weighted"
+    assert (
+        reproduce.main(
+            ["--out", str(weighted), "--tasks", "light", "--first-window-weight", "10", "--dry-run"]
+        )
+        == 0
+    )
+    recorded = json.loads((weighted / "recipe.json").read_text())
+    assert recorded["first_window_weight"] == 10.0
+    with pytest.raises(SystemExit) as exc:  # the same folder without the weight: refused
+        reproduce.main(["--out", str(weighted), "--tasks", "light", "--dry-run"])
+    assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err

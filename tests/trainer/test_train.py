@@ -239,7 +239,7 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
     batch = chunked_batches(frames, [0], cfg.model.history, 16, 16, np.random.default_rng(0))[0]
     idx = torch.from_numpy(batch.frames)
     static, ego = frames.static[idx], frames.ego[idx]
-    l_policy, _ = Phase1(model, marker_loss=True, detach_explicit=detach)(
+    l_policy, _, _ = Phase1(model, marker_loss=True, detach_explicit=detach)(
         static, ego, batch, frames
     )
     l_policy.backward()
@@ -247,6 +247,45 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
     d_b = cfg.model.marker_dim
     assert head[d_b:].abs().sum() > 0  # the implicit features learn from the policy either way
     assert (head[:d_b].abs().sum() == 0) == detach
+
+
+def test_the_first_window_weight_weighs_each_demonstrations_first_window(
+    tiny_pick_dataset: Path,
+) -> None:
+    from civil.trainer.data import first_frames, make_batch
+    from civil.trainer.model import CivilModel
+    from civil.trainer.train import Phase1
+
+    cfg = tiny("bc")
+    frames = load_frames(tiny_pick_dataset)
+    is_first = first_frames(frames)
+    assert is_first.sum() == len(frames.episodes) and is_first[frames.episodes[1][0]]
+    model = CivilModel(cfg.model, with_causal=False).eval()  # no dropout: the same twice
+    rows = np.concatenate(
+        [windows(frames, [0], cfg.model.history)[:6], windows(frames, [1], cfg.model.history)[:3]]
+    )
+    batch = make_batch(rows)  # two first windows among nine
+    idx = torch.from_numpy(batch.frames)
+    static, ego = frames.static[idx], frames.ego[idx]
+    with torch.no_grad():
+        plain, _, first = Phase1(model, False, is_first=is_first)(static, ego, batch, frames)
+        heavy, _, first_again = Phase1(model, False, is_first=is_first, first_weight=5.0)(
+            static, ego, batch, frames
+        )
+    rest = (9 * plain - 2 * first) / 7  # the mean of the seven other windows
+    assert float(first_again) == pytest.approx(float(first))
+    assert float(heavy) == pytest.approx(float((7 * rest + 5 * 2 * first) / (7 + 5 * 2)), rel=1e-5)
+    assert float(first) != pytest.approx(float(rest))  # else the weight could not show
+
+
+def test_training_logs_the_first_windows_loss_and_refuses_a_bad_weight(
+    tiny_pick_dataset: Path,
+) -> None:
+    h = train(tiny_pick_dataset, replace(tiny("bc", epochs=2), first_window_weight=10.0)).history
+    assert len(h["train_policy_first"]) == 2 and np.isfinite(h["train_policy_first"]).all()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="first_window_weight must be a positive number"):
+            replace(tiny("bc"), first_window_weight=bad)
 
 
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
