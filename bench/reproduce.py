@@ -402,10 +402,11 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--epochs must be >= 1")
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be >= 1")
-    if args.first_window_weight is not None and not (
-        math.isfinite(args.first_window_weight) and args.first_window_weight > 0
-    ):
-        p.error("--first-window-weight must be a positive number")
+    if args.first_window_weight is not None:
+        try:  # the trainer's own check, before any collection
+            TrainConfig(first_window_weight=args.first_window_weight)
+        except ValueError as exc:
+            p.error(str(exc))
     if not args.report_only:
         recipe = {"epochs": args.epochs, "chunk": TrainConfig().chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
