@@ -210,9 +210,15 @@ def main(argv: list[str] | None = None) -> int:
                 args.out.with_suffix(".png"),
                 f"{args.method} ({args.preset}) on {args.data.name}",
             )
-            best = min(v for v in result.history["val_action_mse"] if math.isfinite(v))
+            h = result.history
+            kept = min(
+                (i for i, v in enumerate(h["val_policy"]) if math.isfinite(v)),
+                key=lambda i: h["val_policy"][i],
+            )
             print(
-                f"{args.out}: {config.method}/{config.preset}, {result.seconds:.0f} s, best validation action MSE {best:.4f}"
+                f"{args.out}: {config.method}/{config.preset}, {result.seconds:.0f} s, kept epoch"
+                f" {h['epoch'][kept]} (phase {h['phase'][kept]}): validation action MSE"
+                f" {h['val_action_mse'][kept]:.4f}, first windows {h['val_policy_first'][kept]:.4f}"
             )
         if distributed:
             torch.distributed.destroy_process_group()

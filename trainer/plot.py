@@ -22,6 +22,7 @@ def plot_history(history: dict[str, list[float]], path: Path, title: str) -> Non
         ("train_policy_match", "L_match (train)"),
         ("train_policy_first", "first windows' MSE (train)"),
         ("val_action_mse", "action MSE (validation)"),
+        ("val_policy_first", "first windows' MSE (validation)"),
     ):
         y = np.asarray(history.get(key, [np.nan] * len(epoch)), dtype=float)
         if np.isfinite(y).any():

@@ -11,8 +11,10 @@ L_explicit on their explicit part, as in the paper), over demonstrations and pla
 Two options change it (both off in the presets; RESULTS.md, sixth round): the standardised
 L_causal, and L_match, the policy's output on the causal features against its output on
 f_psi's. ``train(..., phase1_from=checkpoint)`` runs phase 2 alone on a trained model.
-The checkpoint kept is the one with the lowest validation action MSE, in phase 2 measured
-through the causal encoders (what the robot will run).
+The checkpoint kept is the one with the lowest validation objective: the action MSE on the
+validation episodes weighted as L_policy weighs it (a demonstration's first window by
+``first_window_weight``; at 1, the plain action MSE), in phase 2 measured through the
+causal encoders (what the robot will run).
 
 Runs alone or under ``torchrun`` (DistributedDataParallel: gloo on CPUs, nccl on GPUs).
 """
@@ -25,7 +27,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import astuple, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -71,6 +73,8 @@ class History:
     train_policy_match: list[float] = field(default_factory=list)
     train_policy_first: list[float] = field(default_factory=list)  # demos' first windows
     val_action_mse: list[float] = field(default_factory=list)
+    val_policy_first: list[float] = field(default_factory=list)  # validation demos' first windows
+    val_policy: list[float] = field(default_factory=list)  # weighted as L_policy: chooses the epoch
     seconds: list[float] = field(default_factory=list)
 
     def add(self, **row: float) -> None:
@@ -314,6 +318,16 @@ def _mean_across_ranks(value: float) -> float:
     return float(t.item()) / world
 
 
+@dataclass(frozen=True)
+class Validation:
+    """The policy's error on whole validation episodes (normalised units of what it
+    predicts: joint velocities or twists)."""
+
+    action_mse: float  # every window alike
+    first_mse: float  # the demonstrations' first windows alone
+    objective: float  # weighted as L_policy (first windows by first_weight): chooses the epoch
+
+
 @torch.no_grad()
 def validate(
     model: CivilModel,
@@ -322,14 +336,18 @@ def validate(
     encoders: Encoders,
     use_mask: bool,
     bf16: bool,
-) -> float:
-    """Action MSE (normalised units of what the policy predicts: joint velocities or
-    twists) on whole validation episodes."""
+    first_weight: float = 1.0,
+) -> Validation:
+    """The action MSE on ``episodes``, all windows and first windows, and the objective
+    L_policy trains (which equals the action MSE at a first-window weight of 1)."""
+    nan = float("nan")
     if not episodes:
-        return float("nan")
+        return Validation(nan, nan, nan)
     model.eval()
     rows = windows(frames, episodes, model.cfg.history)
-    total, count = 0.0, 0
+    is_first = first_frames(frames)
+    per_window = []
+    first = []
     for i in range(0, len(rows), 256):
         batch = make_batch(rows[i : i + 256])
         s, e = _images(frames, batch.frames, use_mask)
@@ -340,9 +358,15 @@ def validate(
         pred = model.policy_forward(state, ex.float()[w], im.float()[w], eg.float()[w])
         last = torch.from_numpy(batch.targets)
         target = model.policy_target(frames.state[last], frames.actions[last])
-        total += float(F.mse_loss(pred, target, reduction="sum"))
-        count += target.numel()
-    return total / count
+        per_window.append(((pred.float() - target) ** 2).mean(dim=1))
+        first.append(torch.from_numpy(is_first[batch.targets]))
+    err, is_first_window = torch.cat(per_window).double(), torch.cat(first)
+    weight = torch.where(is_first_window, first_weight, 1.0).double()
+    return Validation(
+        action_mse=float(err.mean()),
+        first_mse=float(err[is_first_window].mean()) if is_first_window.any() else nan,
+        objective=float((err * weight).sum() / weight.sum()),
+    )
 
 
 def train(
@@ -352,7 +376,7 @@ def train(
     init_weights: dict[str, torch.Tensor] | None = None,
     phase1_from: Checkpoint | None = None,
 ) -> TrainResult:
-    """Train a model from a dataset; returns the best model by validation action MSE.
+    """Train a model from a dataset; returns the best model by validation objective.
 
     With ``phase1_from`` (a checkpoint of a method with phase 2, trained on this dataset)
     phase 1 is taken from it as it stands and only the causal encoders are trained anew:
@@ -425,14 +449,21 @@ class _Run:
 
     def validation(
         self, model: CivilModel, encoders: Encoders, use_mask: bool, fallback: float
-    ) -> float:
-        """Validation action MSE through ``encoders``, or ``fallback`` without validation
-        episodes."""
+    ) -> Validation:
+        """The validation errors through ``encoders``; without validation episodes, the
+        epoch's training loss (``fallback``) stands in for the action MSE and objective."""
         if not self.val_eps:
-            return fallback
-        return _mean_across_ranks(
-            validate(model, self.frames, self.val_eps, encoders, use_mask, self.config.bf16)
+            return Validation(fallback, float("nan"), fallback)
+        v = validate(
+            model,
+            self.frames,
+            self.val_eps,
+            encoders,
+            use_mask,
+            self.config.bf16,
+            self.config.first_window_weight,
         )
+        return Validation(*(_mean_across_ranks(x) for x in astuple(v)))
 
     def end_epoch(
         self,
@@ -440,25 +471,27 @@ class _Run:
         best: tuple[float, dict],
         phase: int,
         epoch: int,
+        val: Validation,
         shown: dict[str, float],
         **losses: float,
     ) -> tuple[float, dict]:
-        """Record an epoch (``shown["val"]`` is its validation action MSE), report it, and
-        return the best (validation MSE, state_dict) so far."""
-        val = shown["val"]
+        """Record an epoch, report it, and return the best (validation objective,
+        state_dict) so far."""
         first = 0 if phase == 1 else self.config.epochs
         self.history.add(
             epoch=first + epoch,
             phase=phase,
-            val_action_mse=val,
+            val_action_mse=val.action_mse,
+            val_policy_first=val.first_mse,
+            val_policy=val.objective,
             seconds=time.perf_counter() - self.t0,
             **losses,
         )
-        if val < best[0]:
-            best = (val, copy.deepcopy(model.state_dict()))
+        if val.objective < best[0]:
+            best = (val.objective, copy.deepcopy(model.state_dict()))
         if self.progress:
             total = self.config.epochs if phase == 1 else self.config.phase2_epochs
-            self.progress(f"phase {phase}", epoch, total, shown)
+            self.progress(f"phase {phase}", epoch, total, {**shown, "val": val.action_mse})
         return best
 
 
@@ -559,7 +592,8 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             best,
             1,
             epoch,
-            {"policy": sums[0], "explicit": sums[1], "val": val},
+            val,
+            {"policy": sums[0], "explicit": sums[1]},
             train_policy=_mean_across_ranks(float(sums[0])),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=float("nan"),
@@ -653,7 +687,8 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             best,
             2,
             epoch,
-            {"causal": sums[0], "explicit": sums[1], "match": sums[2], "val": val},
+            val,
+            {"causal": sums[0], "explicit": sums[1], "match": sums[2]},
             train_policy=float("nan"),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=_mean_across_ranks(float(sums[0])),

@@ -288,6 +288,47 @@ def test_training_logs_the_first_windows_loss_and_refuses_a_bad_weight(
             replace(tiny("bc"), first_window_weight=bad)
 
 
+def test_validation_weighs_the_first_windows_as_training_does(tiny_pick_dataset: Path) -> None:
+    from civil.trainer.model import CivilModel
+    from civil.trainer.train import validate
+
+    cfg = tiny("bc")
+    frames = load_frames(tiny_pick_dataset)
+    model = CivilModel(cfg.model, with_causal=False)
+    episodes = [0, 1, 2]
+    n = len(windows(frames, episodes, cfg.model.history))
+    plain, heavy = (
+        validate(model, frames, episodes, model.encoders, False, False, first_weight=w)
+        for w in (1.0, 5.0)
+    )
+    assert plain.objective == pytest.approx(plain.action_mse)
+    assert heavy.action_mse == pytest.approx(plain.action_mse)
+    assert heavy.first_mse == pytest.approx(plain.first_mse)
+    rest = (n * plain.action_mse - 3 * plain.first_mse) / (n - 3)  # three first windows
+    assert heavy.objective == pytest.approx(
+        ((n - 3) * rest + 5 * 3 * plain.first_mse) / (n - 3 + 5 * 3), rel=1e-6
+    )
+    assert plain.first_mse != pytest.approx(rest)  # else the weight could not show
+
+
+def test_the_kept_epoch_is_the_one_with_the_best_weighted_validation(
+    tiny_pick_dataset: Path,
+) -> None:
+    from civil.trainer.train import validate
+
+    cfg = replace(tiny("bc", epochs=4), first_window_weight=10.0, val_fraction=0.34, bf16=False)
+    result = train(tiny_pick_dataset, cfg)
+    h = result.history
+    assert len(h["val_policy"]) == len(h["val_policy_first"]) == 4
+    assert np.isfinite(h["val_policy_first"]).all()
+    frames = load_frames(tiny_pick_dataset)
+    m = result.model
+    again = validate(m, frames, result.val_episodes, m.encoders, False, False, 10.0)
+    assert again.objective == pytest.approx(min(h["val_policy"]), rel=1e-5)
+    kept = int(np.argmin(h["val_policy"]))
+    assert again.action_mse == pytest.approx(h["val_action_mse"][kept], rel=1e-5)
+
+
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
     assert preset("fast", "civil").detach_explicit
     assert not preset("paper", "civil").detach_explicit
