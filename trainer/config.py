@@ -68,6 +68,11 @@ class ModelConfig:
     cnn_channels: tuple[int, ...] = (32, 64, 64, 64)
     cnn_strides: tuple[int, ...] = (2, 1, 2, 1)  # keypoint maps at 1/4 of the input size
     keypoints: int = 32  # spatial-softmax keypoints of the small CNN
+    # The small CNN's head also sees the batch-normalised global average of its last
+    # feature map: what an object looks like, wherever it is (light's bulb, on or off),
+    # which keypoint positions carry only weakly at initialisation (docs/RESULTS.md,
+    # eleventh round). Checkpoints from before it have none.
+    pooled: bool = True
     grasp_point: bool = True  # the state token also sees the grasp point (forward kinematics)
     # What the action network predicts: joint velocities, or the grasp point's twist (the
     # paper's simulation actions) turned into joint velocities by resolved-rate control
@@ -141,6 +146,7 @@ class ModelConfig:
         for key in ("static_size", "ego_size", "cnn_channels", "cnn_strides"):
             if key in d:
                 d[key] = tuple(d[key])
+        d.setdefault("pooled", False)  # saved before the pooled features existed
         return cls(**d)
 
 

@@ -57,10 +57,21 @@ class SpatialSoftmax(nn.Module):
 
 
 class SmallCNN(nn.Module):
-    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head."""
+    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head.
+
+    With ``pooled`` the head also sees the global average of the last feature map,
+    batch-normalised: an appearance feature (is the bulb yellow?) that varies across images
+    from initialisation on, where a keypoint's position moves by a fraction of a pixel when
+    an object of a few pixels changes colour.
+    """
 
     def __init__(
-        self, channels: tuple[int, ...], strides: tuple[int, ...], keypoints: int, out_dim: int
+        self,
+        channels: tuple[int, ...],
+        strides: tuple[int, ...],
+        keypoints: int,
+        out_dim: int,
+        pooled: bool = False,
     ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
@@ -75,12 +86,19 @@ class SmallCNN(nn.Module):
         self.body = nn.Sequential(*layers)
         self.keypoints = nn.Conv2d(c_in, keypoints, 1)
         self.softmax = SpatialSoftmax(keypoints)
+        self.pool_norm = nn.BatchNorm1d(c_in) if pooled else None
+        head_in = 2 * keypoints + (c_in if pooled else 0)
         self.head = nn.Sequential(
-            nn.Linear(2 * keypoints, 256), nn.ReLU(inplace=True), nn.Linear(256, out_dim)
+            nn.Linear(head_in, 256), nn.ReLU(inplace=True), nn.Linear(256, out_dim)
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(self.softmax(self.keypoints(self.body(x))).float())
+        f = self.body(x)
+        points = self.softmax(self.keypoints(f)).float()
+        if self.pool_norm is None:
+            return self.head(points)
+        pooled = self.pool_norm(f.float().mean(dim=(2, 3)))
+        return self.head(torch.cat([points, pooled], dim=1))
 
 
 class BasicBlock(nn.Module):
@@ -167,7 +185,9 @@ class ImageEncoder(nn.Module):
         if cfg.encoder == "resnet18":
             self.net: nn.Module = ResNet18(out_dim)
         else:
-            self.net = SmallCNN(cfg.cnn_channels, cfg.cnn_strides, cfg.keypoints, out_dim)
+            self.net = SmallCNN(
+                cfg.cnn_channels, cfg.cnn_strides, cfg.keypoints, out_dim, cfg.pooled
+            )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.net(preprocess(images, self.size)).float()

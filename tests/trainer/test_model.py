@@ -146,6 +146,54 @@ def test_pixels_outside_the_boxes_cannot_change_phase1_features() -> None:
     assert not torch.allclose(c[1], d[1])
 
 
+def _bulb_scenes(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, np.ndarray]:
+    """Masked-looking scenes: two buttons anywhere, a 4 px bulb yellow (on) or grey (off)."""
+    imgs = np.zeros((n, 96, 96, 3), np.uint8)
+    on = rng.integers(0, 2, n).astype(bool)
+    for i in range(n):
+        for colour in ((30, 190, 50), (30, 50, 215)):
+            x, y = rng.integers(8, 88, size=2)
+            imgs[i, y - 5 : y + 5, x - 5 : x + 5] = colour
+        imgs[i, 10:14, 80:84] = (230, 200, 30) if on[i] else (120, 120, 120)
+    return torch.from_numpy(imgs), on
+
+
+def test_the_pooled_features_move_with_a_small_objects_colour_from_initialisation() -> None:
+    """Light's bulb moves the keypoints' positions by a fraction of a pixel: at
+    initialisation a keypoint-only encoder's output barely depends on it, so the policy's
+    gradient cannot find it (docs/RESULTS.md, eleventh round); the pooled features do."""
+    from civil.trainer.model import SmallCNN, preprocess
+
+    imgs, on = _bulb_scenes(64, np.random.default_rng(0))
+    x = preprocess(imgs, (96, 96))
+    for seed in range(3):
+        shift = {}
+        for pooled in (False, True):
+            torch.manual_seed(seed)
+            net = SmallCNN((32, 64, 64, 64), (2, 1, 2, 1), 32, 32, pooled).train()
+            with torch.no_grad():
+                f = net(x).numpy()
+            shift[pooled] = np.abs(f[on].mean(0) - f[~on].mean(0)).max()
+        assert shift[True] > 20 * shift[False], shift
+
+
+def test_models_saved_before_the_pooled_features_load_without_them() -> None:
+    cfg = ModelConfig()
+    assert cfg.pooled and preset("fast", "civil").model.pooled
+    old = cfg.to_dict()
+    del old["pooled"]
+    assert not ModelConfig.from_dict(old).pooled
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    small = dict(static_size=(64, 64), ego_size=(48, 48))
+    widths = {
+        pooled: CivilModel(ModelConfig(pooled=pooled, **small), with_causal=False)
+        .encoders.static.net.head[0]
+        .in_features
+        for pooled in (False, True)
+    }
+    assert widths == {False: 64, True: 128}
+
+
 def _square_images(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """Images with a red square at a random place; the 'marker' is its centre (px / 100)."""
     imgs = np.full((n, 96, 96, 3), 90, np.uint8)
