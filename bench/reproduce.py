@@ -15,7 +15,8 @@ regions reported apart. Every step is the project's own command line, run as a s
 
 ``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
-the preset's batching, ``chunk``) in ``recipe.json`` and refuses another one, so a
+the preset's batching, ``chunk``, and whether its small CNN has the pooled features) in
+``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
 changes the speed, not the schedule, and is not recorded. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
@@ -408,9 +409,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             p.error(str(exc))
     if not args.report_only:
-        recipe = {"epochs": args.epochs, "chunk": TrainConfig().chunk}
+        preset_cfg = TrainConfig()
+        recipe = {"epochs": args.epochs, "chunk": preset_cfg.chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
             recipe["first_window_weight"] = args.first_window_weight
+        if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
+            recipe["pooled"] = True
         problem = check_recipe(args.out, recipe)
         if problem:
             p.error(problem)

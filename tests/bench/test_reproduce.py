@@ -133,7 +133,12 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
         == 0
     )
     recorded = json.loads((weighted / "recipe.json").read_text())
-    assert recorded["first_window_weight"] == 10.0
+    assert recorded["first_window_weight"] == 10.0 and recorded["pooled"] is True
+    before = tmp_path / "before-pooled"  # a folder trained without the pooled features
+    reproduce.check_recipe(before, {"epochs": None, "chunk": 4})
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(before), "--tasks", "light", "--dry-run"])
+    assert exc.value.code == 2 and "'pooled': True" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # the same folder without the weight: refused
         reproduce.main(["--out", str(weighted), "--tasks", "light", "--dry-run"])
     assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
