@@ -61,6 +61,11 @@ def light_probe() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
+def gate_probe() -> ModuleType:
+    return load_bench("gate_probe")
+
+
+@pytest.fixture(scope="module")
 def tiny_light_dataset(tmp_path_factory) -> Path:
     """4 light demonstrations and 1 play episode, collected for real."""
     from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder

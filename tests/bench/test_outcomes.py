@@ -4,12 +4,15 @@ whether it followed the toy block's colour instead of the light."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from civil.trainer.config import preset
 from civil.trainer.data import load_frames
+from civil.trainer.model import CivilModel
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -89,3 +92,22 @@ def test_light_probe_trains_and_reports_held_out_accuracy(
         assert 0.0 <= out[key] <= 1.0
     labels = light_probe.light_labels(tiny_light_dataset, load_frames(tiny_light_dataset, 4))
     assert set(np.unique(labels)) <= {0.0, 1.0}
+
+
+def test_gate_probe_reads_the_first_windows_and_the_light(
+    gate_probe, tiny_light_dataset: Path, tiny_pick_dataset: Path, capsys
+) -> None:
+    frames = load_frames(tiny_light_dataset, 0, 0)
+    cfg = replace(preset("fast", "civil").model, marker_dim=frames.meta.marker_dim)
+    side = gate_probe._Side(tiny_light_dataset, CivilModel(cfg, with_causal=False))
+    assert int(side.first.sum()) == len(frames.episodes)  # one first window per demonstration
+    starts = [s for s, _ in frames.episodes]
+    assert set(side.rows[side.first.numpy(), -1].tolist()) == set(starts)
+    assert set(side.light.unique().tolist()) <= {-1.0, 1.0}
+    data = str(tiny_light_dataset)
+    assert gate_probe.main([data, data, "--epochs", "1", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["features"] for r in rows] == list(gate_probe.FEATURES)
+    assert all(np.isfinite(r["train_first_mse"]) and r["test_first_mse"] >= 0 for r in rows)
+    with pytest.raises(SystemExit, match="not light"):
+        gate_probe.main([str(tiny_pick_dataset), data, "--epochs", "1", "--features", "none"])
