@@ -45,43 +45,46 @@ from policy_ceiling import carried_forward
 from civil.trainer.config import preset
 from civil.trainer.data import Frames, Normalisation, first_frames, load_frames, make_batch, windows
 from civil.trainer.model import CivilModel, ImageEncoder
-from civil.trainer.train import _images, shift
+from civil.trainer.train import _images, first_weighted, shift
 
 FEATURES = ("pooled", "keypoints", "bit", "none")
 FIRST_WEIGHT = 10.0
 
 
 class _Side:
-    """One dataset as the probe reads it: frames, carried-forward markers, the light."""
+    """One dataset as the probe reads it: frames, the light, the windows (history 0)."""
 
-    def __init__(self, path: Path, model: CivilModel) -> None:
+    def __init__(self, path: Path) -> None:
         self.frames: Frames = load_frames(path, 0, 0)
         f = self.frames
         if f.meta.task != "light":
             raise SystemExit(f"gate_probe: {path} is a {f.meta.task} dataset, not light")
-        self.markers = carried_forward(
-            (f.markers - model.marker_mean) / model.marker_std, f.episodes
-        )
         self.light = torch.from_numpy(light_labels(path, f)) * 2 - 1
         self.rows = windows(f, list(range(len(f.episodes))), 0)
         self.first = torch.from_numpy(first_frames(f)[self.rows[:, -1]])
 
+    def markers(self, model: CivilModel) -> torch.Tensor:
+        """Normalised by ``model``'s statistics, carried forward where a marker was unseen."""
+        f = self.frames
+        return carried_forward((f.markers - model.marker_mean) / model.marker_std, f.episodes)
 
-def probe(train_path: Path, test_path: Path, features: str, epochs: int, seed: int) -> list[dict]:
+
+def probe(train: _Side, test: _Side, features: str, epochs: int, seed: int) -> list[dict]:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    probe_frames = load_frames(train_path, 0, 0)
     cfg = replace(
         preset("fast", "civil", history=0).model,
-        marker_dim=probe_frames.meta.marker_dim,
+        marker_dim=train.frames.meta.marker_dim,
         pooled=features == "pooled",
     )
     model = CivilModel(cfg, with_causal=False)
-    Normalisation.fit(probe_frames, list(range(len(probe_frames.episodes)))).load_into(model)
-    train, test = _Side(train_path, model), _Side(test_path, model)
+    Normalisation.fit(train.frames, list(range(len(train.frames.episodes)))).load_into(model)
+    train_markers, test_markers = train.markers(model), test.markers(model)
     encoder = ImageEncoder(cfg, cfg.static_size, cfg.static_implicit_dim)
 
-    def errors(side: _Side, rows: np.ndarray, training: bool) -> torch.Tensor:
+    def errors(
+        side: _Side, markers: torch.Tensor, rows: np.ndarray, training: bool
+    ) -> torch.Tensor:
         r = torch.from_numpy(rows)
         implicit = torch.zeros(*rows.shape, cfg.static_implicit_dim)
         if features in ("pooled", "keypoints"):
@@ -94,7 +97,7 @@ def probe(train_path: Path, test_path: Path, features: str, epochs: int, seed: i
             implicit[..., 0] = side.light[r]
         f = side.frames
         pred = model.policy_forward(
-            f.state[r], side.markers[r], implicit, torch.zeros(*rows.shape, cfg.ego_dim)
+            f.state[r], markers[r], implicit, torch.zeros(*rows.shape, cfg.ego_dim)
         )
         last = torch.from_numpy(rows[:, -1])
         return ((pred - model.policy_target(f.state[last], f.actions[last])) ** 2).mean(dim=1)
@@ -108,10 +111,9 @@ def probe(train_path: Path, test_path: Path, features: str, epochs: int, seed: i
         encoder.train()
         firsts = []
         for pick in np.array_split(rng.permutation(len(train.rows)), max(1, len(train.rows) // 32)):
-            err = errors(train, train.rows[pick], True)
+            err = errors(train, train_markers, train.rows[pick], True)
             is_first = train.first[pick]
-            weight = torch.where(is_first, FIRST_WEIGHT, 1.0)
-            loss = (err * weight).sum() / weight.sum()
+            loss = first_weighted(err, is_first, FIRST_WEIGHT)
             opt.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(params, 1.0)
@@ -122,7 +124,7 @@ def probe(train_path: Path, test_path: Path, features: str, epochs: int, seed: i
             model.eval()
             encoder.eval()
             with torch.no_grad():
-                held_out = float(errors(test, test_first, False).mean())
+                held_out = float(errors(test, test_markers, test_first, False).mean())
             out.append(
                 {
                     "features": features,
@@ -147,9 +149,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.epochs < 1:
         p.error("--epochs must be at least 1")
     torch.set_num_threads(1)
+    train, test = _Side(args.train), _Side(args.test)
     rows = []
     for features in args.features:
-        rows += probe(args.train, args.test, features, args.epochs, args.seed)
+        rows += probe(train, test, features, args.epochs, args.seed)
     if args.json:
         print(json.dumps({"train": str(args.train), "test": str(args.test), "rows": rows}))
         return 0

@@ -134,6 +134,13 @@ def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
 # ---------------------------------------------------------------- losses as modules (for DDP)
 
 
+def first_weighted(per_window: torch.Tensor, is_first: torch.Tensor, weight: float) -> torch.Tensor:
+    """The mean of per-window errors with each demonstration's first window weighed
+    ``weight`` and the others 1: how L_policy, and the validation objective, weigh them."""
+    w = torch.where(is_first, weight, 1.0).to(per_window.dtype)
+    return (per_window * w).sum() / w.sum()
+
+
 class Phase1(nn.Module):
     """Encoders + policy; ``forward`` returns (L_policy, L_explicit, first-window MSE).
 
@@ -174,8 +181,7 @@ class Phase1(nn.Module):
             first = torch.zeros_like(per_window, dtype=torch.bool)
         else:
             first = torch.from_numpy(self.is_first[batch.targets])
-        weight = torch.where(first, self.first_weight, 1.0)
-        l_policy = (per_window * weight).sum() / weight.sum()
+        l_policy = first_weighted(per_window, first, self.first_weight)
         l_first = (
             per_window[first].mean().detach()
             if first.any()
@@ -361,11 +367,10 @@ def validate(
         per_window.append(((pred.float() - target) ** 2).mean(dim=1))
         first.append(torch.from_numpy(is_first[batch.targets]))
     err, is_first_window = torch.cat(per_window).double(), torch.cat(first)
-    weight = torch.where(is_first_window, first_weight, 1.0).double()
     return Validation(
         action_mse=float(err.mean()),
         first_mse=float(err[is_first_window].mean()) if is_first_window.any() else nan,
-        objective=float((err * weight).sum() / weight.sum()),
+        objective=float(first_weighted(err, is_first_window, first_weight)),
     )
 
 

@@ -4,15 +4,12 @@ whether it followed the toy block's colour instead of the light."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from civil.trainer.config import preset
 from civil.trainer.data import load_frames
-from civil.trainer.model import CivilModel
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -98,8 +95,7 @@ def test_gate_probe_reads_the_first_windows_and_the_light(
     gate_probe, tiny_light_dataset: Path, tiny_pick_dataset: Path, capsys
 ) -> None:
     frames = load_frames(tiny_light_dataset, 0, 0)
-    cfg = replace(preset("fast", "civil").model, marker_dim=frames.meta.marker_dim)
-    side = gate_probe._Side(tiny_light_dataset, CivilModel(cfg, with_causal=False))
+    side = gate_probe._Side(tiny_light_dataset)
     assert int(side.first.sum()) == len(frames.episodes)  # one first window per demonstration
     starts = [s for s, _ in frames.episodes]
     assert set(side.rows[side.first.numpy(), -1].tolist()) == set(starts)
