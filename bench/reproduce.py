@@ -39,6 +39,7 @@ import fcntl
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -100,8 +101,12 @@ class Steps:
             self._say(f"{what}: would run {' '.join(argv)}")
             return False
         self._say(f"{what}: {' '.join(argv)}")
+        tool = _tool(argv[0])
+        if tool is None:
+            self._say(f"{what}: FAILED: {argv[0]} is not installed beside {sys.executable}")
+            return False
         t = time.perf_counter()
-        proc = subprocess.run(argv, check=False, capture_output=True, text=True)
+        proc = subprocess.run([tool, *argv[1:]], check=False, capture_output=True, text=True)
         if proc.returncode != 0:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
             self._say(f"{what}: FAILED (exit {proc.returncode}): {tail[0]}")
@@ -114,6 +119,15 @@ class Steps:
                 return False
             _atomic_write(output, lines[-1] + "\n")
         return True
+
+
+def _tool(name: str) -> str | None:
+    """The command ``name`` of the environment running this script (its ``bin`` folder, so
+    an unactivated ``.venv/bin/python bench/reproduce.py`` finds its tools), else on PATH."""
+    here = Path(sys.executable).parent / name
+    if here.is_file() and os.access(here, os.X_OK):
+        return str(here)
+    return shutil.which(name)
 
 
 @contextlib.contextmanager

@@ -31,6 +31,17 @@ def test_a_step_runs_once_and_is_skipped_when_its_output_exists(reproduce, tmp_p
     assert "done before" in log and "FAILED (exit 1): civil-eval: no such model" in log
 
 
+def test_tools_come_from_the_running_environment_without_path(
+    reproduce, tmp_path: Path, monkeypatch
+) -> None:
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))  # as with an unactivated .venv
+    steps = reproduce.Steps(tmp_path / "out", dry_run=False)
+    assert steps.run("collect", None, ["civil-collect", "--help"])
+    assert not steps.run("collect", None, ["civil-no-such-tool", "--help"])
+    log = (tmp_path / "out" / "reproduce.log").read_text()
+    assert "FAILED: civil-no-such-tool is not installed beside" in log
+
+
 def test_a_seeds_collection_waits_for_another_holding_its_lock(reproduce, tmp_path: Path) -> None:
     import fcntl
     import threading
