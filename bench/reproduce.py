@@ -15,7 +15,8 @@ regions reported apart. Every step is the project's own command line, run as a s
 
 ``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
-the preset's batching, ``chunk``, and whether its small CNN has the pooled features) in
+the preset's batching, ``chunk``, whether its small CNN has the pooled features and
+whether its BatchNorm statistics are recomputed before each validation) in
 ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
 changes the speed, not the schedule, and is not recorded. ``--first-window-weight`` weighs
@@ -429,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
             recipe["first_window_weight"] = args.first_window_weight
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
             recipe["pooled"] = True
+        if preset_cfg.precise_norm:  # and before precise BatchNorm
+            recipe["precise_norm"] = True
         problem = check_recipe(args.out, recipe)
         if problem:
             p.error(problem)

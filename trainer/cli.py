@@ -109,6 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
         "features against its output on f_psi's of the masked images (default 0: the paper's phase 2)",
     )
     p.add_argument(
+        "--precise-norm",
+        action=argparse.BooleanOptionalAction,
+        help="whether each validation first recomputes the BatchNorm running statistics "
+        "over the training frames (default: the preset's)",
+    )
+    p.add_argument(
         "--first-window-weight",
         type=float,
         help="weight in L_policy of each demonstration's first window, where only the "
@@ -177,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["phase2_policy_weight"] = args.phase2_policy_weight
         if args.first_window_weight is not None:
             overrides["first_window_weight"] = args.first_window_weight
+        if args.precise_norm is not None:
+            overrides["precise_norm"] = args.precise_norm
         phase1_from = None
         if args.phase2_from is not None:
             phase1_from = load_checkpoint(args.phase2_from)

@@ -199,6 +199,13 @@ class TrainConfig:
     # images. On light, at weight 1, the first step stayed at chance after 150 epochs
     # (RESULTS.md, tenth round).
     first_window_weight: float = 1.0
+    # Before each validation, recompute every BatchNorm's running statistics over the
+    # training frames with the epoch's weights ("precise BatchNorm"), so that the epoch is
+    # validated, kept and exported with the statistics of its own weights, not with
+    # averages that lag a moving encoder. On light (pooled features, seed 0, the same
+    # weights) the phase-1 validation action MSE was a median 0.51 over epochs 10-49 with
+    # the running averages and 0.12 recomputed (RESULTS.md, twelfth round).
+    precise_norm: bool = True
 
     def __post_init__(self) -> None:
         MethodSwitches.of(self.method)
@@ -243,6 +250,7 @@ class TrainConfig:
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
         d["model"] = ModelConfig.from_dict(d["model"])
+        d.setdefault("precise_norm", False)  # saved before precise BatchNorm existed
         return cls(**d)
 
 

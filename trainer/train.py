@@ -374,6 +374,35 @@ def validate(
     )
 
 
+NORM_FRAMES = 1024  # frames a precise-BatchNorm pass reads (a fixed sample of the pool)
+
+
+@torch.no_grad()
+def recalibrate_norms(
+    encoders: Encoders, frames: Frames, idx: np.ndarray, use_mask: bool, bf16: bool
+) -> None:
+    """Precise BatchNorm: every BatchNorm of ``encoders`` gets as running statistics the
+    plain average of its batch statistics over the frames ``idx`` (random batches of up to
+    256, in train mode), instead of the exponential average of the last training steps."""
+    norms = [m for m in encoders.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not norms or len(idx) < 2:
+        return
+    was_training = encoders.training
+    encoders.eval()
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches below
+        m.train()
+    for part in np.array_split(idx, -(-len(idx) // 256)):
+        s, e = _images(frames, part, use_mask)
+        with _autocast(bf16):
+            encoders(s, e)
+    for m, momentum in zip(norms, momenta, strict=True):
+        m.momentum = momentum
+    encoders.train(was_training)
+
+
 def train(
     data_path: Path,
     config: TrainConfig,
@@ -453,10 +482,20 @@ class _Run:
     t0: float
 
     def validation(
-        self, model: CivilModel, encoders: Encoders, use_mask: bool, fallback: float
+        self,
+        model: CivilModel,
+        encoders: Encoders,
+        use_mask: bool,
+        fallback: float,
+        pool: np.ndarray,
     ) -> Validation:
         """The validation errors through ``encoders``; without validation episodes, the
-        epoch's training loss (``fallback``) stands in for the action MSE and objective."""
+        epoch's training loss (``fallback``) stands in for the action MSE and objective.
+        With ``precise_norm`` the encoders' BatchNorm statistics are first recomputed on a
+        fixed sample of ``pool``, the frames they train on."""
+        if self.config.precise_norm:
+            sample = np.random.default_rng(self.config.seed).permutation(pool)[:NORM_FRAMES]
+            recalibrate_norms(encoders, self.frames, sample, use_mask, self.config.bf16)
         if not self.val_eps:
             return Validation(fallback, float("nan"), fallback)
         v = validate(
@@ -591,7 +630,13 @@ def _phase1(model: CivilModel, run: _Run) -> None:
                 firsts.append(l_first.item())
         sched.step()
         sums = sums / max(1, len(batches))
-        val = run.validation(model, model.encoders, sw.masked_phase1, float(sums[0]))
+        val = run.validation(
+            model,
+            model.encoders,
+            sw.masked_phase1,
+            float(sums[0]),
+            episode_frames(run.frames.episodes, run.train_eps),
+        )
         best = run.end_epoch(
             model,
             best,
@@ -686,7 +731,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             sums += (l_causal.item(), l_explicit.item(), l_match.item())
         sched.step()
         sums = sums / max(1, len(batches))
-        val = run.validation(model, model.causal, False, float(sums[0]))
+        val = run.validation(model, model.causal, False, float(sums[0]), pool)
         best = run.end_epoch(
             model,
             best,

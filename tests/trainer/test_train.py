@@ -21,7 +21,7 @@ from civil.trainer.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from civil.trainer.config import preset
+from civil.trainer.config import TrainConfig, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
 from civil.trainer.train import train
 
@@ -431,6 +431,59 @@ def test_feature_variance_is_per_feature_and_floored(tiny_pick_dataset: Path) ->
     assert all((v > 0).all() for v in var)
     implicit = var[1]
     torch.testing.assert_close(implicit[0], 1e-3 * implicit.mean() + 1e-8, rtol=0.05, atol=0)
+
+
+def test_precise_norm_gives_the_batchnorms_the_statistics_of_the_training_frames(
+    tiny_pick_dataset: Path,
+) -> None:
+    from civil.trainer.data import episode_frames
+    from civil.trainer.model import CivilModel, preprocess
+    from civil.trainer.train import masked, recalibrate_norms
+
+    cfg = tiny("civil")
+    assert cfg.model.pooled
+    frames = load_frames(tiny_pick_dataset)
+    model = CivilModel(cfg.model, with_causal=True).train()
+    norm = model.encoders.static.net.pool_norm
+    norm.running_mean.fill_(5.0)  # stale statistics
+    norm.running_var.fill_(7.0)
+    idx = episode_frames(frames.episodes, [0, 1, 2])
+    recalibrate_norms(model.encoders, frames, idx, True, False)
+    assert model.encoders.training and norm.training and norm.momentum == 0.1
+    t = torch.from_numpy(idx)
+    with torch.no_grad():
+        static = model.encoders.static
+        images = masked(frames.static[t], frames.static_mask[t])
+        f = static.net.body(preprocess(images, static.size))
+    pooled = f.mean(dim=(2, 3))
+    torch.testing.assert_close(norm.running_mean, pooled.mean(0), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(norm.running_var, pooled.var(0), rtol=0.05, atol=1e-6)
+
+    def settled(result) -> bool:  # recomputing the statistics leaves them as they are
+        m = result.model
+
+        def stats() -> list[torch.Tensor]:
+            return [b.clone() for n, b in m.encoders.named_buffers() if "running_" in n]
+
+        before = stats()
+        pool = episode_frames(frames.episodes, result.train_episodes)
+        sample = np.random.default_rng(cfg.seed).permutation(pool)[:1024]
+        use_mask = result.config.switches.masked_phase1
+        recalibrate_norms(m.encoders, frames, sample, use_mask, False)
+        after = stats()
+        assert len(after) == 4  # both pooled norms' mean and variance
+        return all(
+            torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(before, after, strict=True)
+        )
+
+    base = replace(tiny("bc", epochs=2), bf16=False)
+    assert base.precise_norm  # on in the preset
+    assert settled(train(tiny_pick_dataset, base))
+    lagging = train(tiny_pick_dataset, replace(base, precise_norm=False))
+    assert not settled(lagging)  # the running averages lag
+    old = lagging.config.to_dict()
+    del old["precise_norm"]  # a checkpoint saved before the option says how it was trained
+    assert not TrainConfig.from_dict(old).precise_norm
 
 
 def _civil_train(*args: str) -> subprocess.CompletedProcess:
