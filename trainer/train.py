@@ -487,15 +487,14 @@ class _Run:
         encoders: Encoders,
         use_mask: bool,
         fallback: float,
-        pool: np.ndarray,
+        norm_frames: np.ndarray | None,
     ) -> Validation:
         """The validation errors through ``encoders``; without validation episodes, the
         epoch's training loss (``fallback``) stands in for the action MSE and objective.
-        With ``precise_norm`` the encoders' BatchNorm statistics are first recomputed on a
-        fixed sample of ``pool``, the frames they train on."""
-        if self.config.precise_norm:
-            sample = np.random.default_rng(self.config.seed).permutation(pool)[:NORM_FRAMES]
-            recalibrate_norms(encoders, self.frames, sample, use_mask, self.config.bf16)
+        With ``norm_frames`` (see ``norm_sample``) the encoders' BatchNorm statistics are
+        first recomputed on those frames."""
+        if norm_frames is not None:
+            recalibrate_norms(encoders, self.frames, norm_frames, use_mask, self.config.bf16)
         if not self.val_eps:
             return Validation(fallback, float("nan"), fallback)
         v = validate(
@@ -508,6 +507,13 @@ class _Run:
             self.config.first_window_weight,
         )
         return Validation(*(_mean_across_ranks(x) for x in astuple(v)))
+
+    def norm_sample(self, pool: np.ndarray) -> np.ndarray | None:
+        """The fixed sample of ``pool`` (the frames a phase trains on) that precise BatchNorm
+        reads before every validation of the phase; None without ``precise_norm``."""
+        if not self.config.precise_norm:
+            return None
+        return np.random.default_rng(self.config.seed).permutation(pool)[:NORM_FRAMES]
 
     def end_epoch(
         self,
@@ -596,6 +602,7 @@ def _phase1(model: CivilModel, run: _Run) -> None:
     opt = torch.optim.AdamW(params, lr=run.config.lr, weight_decay=run.config.weight_decay)
     sched = _schedule(opt, run.config)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
+    norm_frames = run.norm_sample(episode_frames(run.frames.episodes, run.train_eps))
     for epoch in range(run.config.epochs):
         model.train()
         batches = _shard(
@@ -630,13 +637,7 @@ def _phase1(model: CivilModel, run: _Run) -> None:
                 firsts.append(l_first.item())
         sched.step()
         sums = sums / max(1, len(batches))
-        val = run.validation(
-            model,
-            model.encoders,
-            sw.masked_phase1,
-            float(sums[0]),
-            episode_frames(run.frames.episodes, run.train_eps),
-        )
+        val = run.validation(model, model.encoders, sw.masked_phase1, float(sums[0]), norm_frames)
         best = run.end_epoch(
             model,
             best,
@@ -680,6 +681,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
     )
     sched = _schedule(opt, run.config)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
+    norm_frames = run.norm_sample(pool)
     for epoch in range(run.config.phase2_epochs):
         model.train()
         model.encoders.eval()
@@ -731,7 +733,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             sums += (l_causal.item(), l_explicit.item(), l_match.item())
         sched.step()
         sums = sums / max(1, len(batches))
-        val = run.validation(model, model.causal, False, float(sums[0]), pool)
+        val = run.validation(model, model.causal, False, float(sums[0]), norm_frames)
         best = run.end_epoch(
             model,
             best,
