@@ -396,7 +396,7 @@ def recalibrate_norms(
         m.train()
     for part in np.array_split(idx, -(-len(idx) // 256)):
         s, e = _images(frames, part, use_mask)
-        with _autocast(bf16):
+        with torch.no_grad(), _autocast(bf16):  # the statistics only; no graph to keep
             encoders(s, e)
     for m, momentum in zip(norms, momenta, strict=True):
         m.momentum = momentum

@@ -216,7 +216,7 @@ def test_explicit_features_regress_the_markers() -> None:
     model.marker_std.copy_(train_b.std(0).clamp_min(1e-3))
     opt = torch.optim.Adam(model.encoders.static.parameters(), lr=2e-3)
     ego = _images(64, 48, 48)
-    for _ in range(150):
+    for _ in range(40):  # held-out error 0.1 after 10 steps, 0.006 after 40
         idx = torch.from_numpy(rng.integers(0, 256, 64))
         ex, _, _ = model.encoders(train_x[idx], ego)
         loss = explicit_loss(model, ex, train_b[idx])
@@ -228,7 +228,7 @@ def test_explicit_features_regress_the_markers() -> None:
         ex, _, _ = model.encoders(test_x, ego)
     err = explicit_loss(model, ex, test_b).item()
     # Normalised MSE on held-out images: from ~1 (predicting the mean) to a small fraction.
-    assert err < 0.1, err
+    assert err < 0.05, err
     # Unseen markers (NaN) are left out of the loss instead of poisoning it.
     b = test_b.clone()
     b[:32] = float("nan")
@@ -258,12 +258,12 @@ def test_causal_encoder_converges_to_the_masked_features() -> None:
         return sum(torch.nn.functional.mse_loss(g, t) for g, t in zip(got, target, strict=True))
 
     start = loss().item()
-    for _ in range(120):
+    for _ in range(30):  # 0.07 of the start after 10 steps, 0.007 after 30
         value = loss()
         opt.zero_grad()
         value.backward()
         opt.step()
-    assert loss().item() < 0.1 * start
+    assert loss().item() < 0.05 * start
 
 
 def test_resnet18_takes_torchvision_names() -> None:

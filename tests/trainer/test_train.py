@@ -26,7 +26,10 @@ from civil.trainer.data import Normalisation, load_frames, split_episodes, windo
 from civil.trainer.train import train
 
 
-def tiny(method: str, epochs: int = 4, phase2: int = 2):
+def tiny(method: str, epochs: int = 4, phase2: int = 2, precise_norm: bool = False):
+    """The fast preset on small images. Precise BatchNorm (a pass over the training
+    frames before each validation, about a sixth of a tiny training) is off unless a test
+    asks for it: the precise-norm test and the short training, which runs the preset."""
     cfg = preset(
         "fast",
         method,
@@ -36,6 +39,7 @@ def tiny(method: str, epochs: int = 4, phase2: int = 2):
         static_size=(64, 64),
         ego_size=(48, 48),
         seed=3,
+        precise_norm=precise_norm,
     )
     return cfg
 
@@ -84,7 +88,7 @@ def test_a_subset_of_demos_and_play_is_the_first_episodes(tiny_pick_dataset: Pat
 
 @pytest.mark.parametrize("method", ["civil", "bc"])
 def test_short_training_lowers_the_losses(tiny_pick_dataset: Path, method: str) -> None:
-    result = train(tiny_pick_dataset, tiny(method, epochs=5, phase2=3))
+    result = train(tiny_pick_dataset, tiny(method, epochs=5, phase2=3, precise_norm=True))
     h = result.history
     p1 = [v for v, ph in zip(h["train_policy"], h["phase"], strict=True) if ph == 1]
     assert p1[-1] < p1[0]
@@ -476,8 +480,8 @@ def test_precise_norm_gives_the_batchnorms_the_statistics_of_the_training_frames
             torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(before, after, strict=True)
         )
 
-    base = replace(tiny("bc", epochs=2), bf16=False)
-    assert base.precise_norm  # on in the preset
+    assert preset("fast", "bc").precise_norm and preset("paper", "bc").precise_norm
+    base = replace(tiny("bc", epochs=2, precise_norm=True), bf16=False)
     assert settled(train(tiny_pick_dataset, base))
     lagging = train(tiny_pick_dataset, replace(base, precise_norm=False))
     assert not settled(lagging)  # the running averages lag
@@ -498,7 +502,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     first, again = tmp_path / "first.pt", tmp_path / "again.pt"
     data = str(tiny_pick_dataset)
     common = ["--no-progress", "--threads", "1"]
-    r = _civil_train(data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *common)
+    fresh = [*common, "--no-precise-norm"]  # --phase2-from takes it from the checkpoint
+    r = _civil_train(data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh)
     assert r.returncode == 0, r.stderr[-2000:]
     r = _civil_train(
         data,
@@ -533,7 +538,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     # What --phase2-from cannot do, each a one-line error.
     bc = tmp_path / "bc.pt"
     assert (
-        _civil_train(data, "--method", "bc", "--out", str(bc), "--epochs", "1", *common).returncode
+        _civil_train(data, "--method", "bc", "--out", str(bc), "--epochs", "1", *fresh).returncode
         == 0
     )
     for extra, message in (
