@@ -225,15 +225,29 @@ def chunked_batches(
         chunks.extend(p for p in pieces if len(p))
     order = rng.permutation(len(chunks))
     per = max(1, batch_windows // chunk)
-    out = []
+    # A batch of one frame (a demonstration's first window alone, whose history repeats
+    # the first frame) cannot train a BatchNorm: it joins its neighbour.
+    packed: list[np.ndarray] = []  # the windows of each batch
     for b in range(0, len(order), per):
-        out.append(make_batch(np.concatenate([chunks[j] for j in order[b : b + per]])))
-    return out
+        these = np.concatenate([chunks[j] for j in order[b : b + per]])
+        if packed and np.unique(packed[-1]).size < 2:
+            packed[-1] = np.concatenate([packed[-1], these])
+        else:
+            packed.append(these)
+    if len(packed) > 1 and np.unique(packed[-1]).size < 2:
+        packed[-2:] = [np.concatenate(packed[-2:])]
+    return [make_batch(r) for r in packed]
 
 
 def frame_batches(indices: np.ndarray, batch: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """One epoch of shuffled frames in batches of ``batch`` (at least 2: a batch of one
+    frame cannot train a BatchNorm); a last batch of one frame joins the batch before."""
     order = rng.permutation(indices)
-    return [order[i : i + batch] for i in range(0, len(order), batch)]
+    size = max(2, batch)
+    out = [order[i : i + size] for i in range(0, len(order), size)]
+    if len(out) > 1 and len(out[-1]) < 2:
+        out[-2:] = [np.concatenate(out[-2:])]
+    return out
 
 
 def episode_frames(spans: list[tuple[int, int]], which: list[int] | None = None) -> np.ndarray:

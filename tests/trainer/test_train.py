@@ -7,10 +7,13 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from civil.runtime.model_dir import verify
 from civil.runtime.transport import free_endpoint
@@ -607,3 +610,35 @@ def test_the_phase2_options_refuse_bad_values() -> None:
         == preset("paper", "civil").phase2_policy_weight
         == 0.0
     )
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 12), min_size=1, max_size=9),
+    batch_windows=st.integers(1, 40),
+    chunk=st.integers(1, 8),
+    seed=st.integers(0, 2**16),
+)
+def test_every_batch_trains_a_batchnorm_and_every_window_comes_once(
+    lengths: list[int], batch_windows: int, chunk: int, seed: int
+) -> None:
+    """A batch of one frame stops training ("Expected more than 1 value per channel"):
+    a demonstration's first window alone is one frame repeated, and on 40 pick
+    demonstrations one came last in an epoch of the fast preset."""
+    from civil.trainer.data import chunked_batches, frame_batches
+
+    starts = np.cumsum([0, *lengths[:-1]])
+    frames = SimpleNamespace(episodes=list(zip(starts.tolist(), lengths, strict=True)))
+    episodes = list(range(len(lengths)))
+    rng = np.random.default_rng(seed)
+    batches = chunked_batches(frames, episodes, 4, batch_windows, chunk, rng)
+    if sum(lengths) > 1:
+        assert all(len(b.frames) >= 2 for b in batches)
+    every = np.concatenate([b.frames[b.windows] for b in batches])
+    expected = windows(frames, episodes, 4)
+    assert sorted(map(tuple, every.tolist())) == sorted(map(tuple, expected.tolist()))
+    pool = np.arange(sum(lengths))
+    shuffled = frame_batches(pool, batch_windows, rng)
+    if len(pool) > 1:
+        assert all(len(b) >= 2 for b in shuffled)
+    assert sorted(np.concatenate(shuffled).tolist()) == pool.tolist()
