@@ -19,7 +19,9 @@ the preset's batching, ``chunk``, whether its small CNN has the pooled features 
 whether its BatchNorm statistics are recomputed before each validation) in
 ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
-changes the speed, not the schedule, and is not recorded. ``--first-window-weight`` weighs
+changes the speed, not the schedule, and is not recorded; nor is ``--retries``, how many
+episodes stopped by a loaded machine (stale frames, missed deadlines) each evaluation runs
+again instead of failing. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
 --first-window-weight``) and is recorded in the recipe. Reproductions side by side may
 share a (task, seed): the collection of a seed's dataset holds a lock on it
@@ -197,6 +199,7 @@ def one_run(
     epochs: int | None = None,
     threads: int | None = None,
     first_window_weight: float | None = None,
+    retries: int = 0,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -251,6 +254,8 @@ def one_run(
             str(EVAL_SEED),
             "--plot",
             str(folder / f"{run.method}.eval.png"),
+            "--retries",
+            str(retries),
             "--json",
         ],
     )
@@ -409,6 +414,13 @@ def main(argv: list[str] | None = None) -> int:
         help="weight in L_policy of each demonstration's first window, for every method "
         "(civil-train --first-window-weight; recorded in the recipe)",
     )
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=3,
+        help="episodes of an evaluation stopped by stale frames or missed deadlines (a loaded"
+        " machine) that civil-eval runs again (civil-eval --retries; default 3)",
+    )
     p.add_argument("--report-only", action="store_true", help="summarise finished runs only")
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
     args = p.parse_args(argv)
@@ -418,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--epochs must be >= 1")
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be >= 1")
+    if args.retries < 0:
+        p.error("--retries must be >= 0")
     if args.first_window_weight is not None:
         try:  # the trainer's own check, before any collection
             TrainConfig(first_window_weight=args.first_window_weight)
@@ -460,6 +474,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.epochs,
                     args.threads,
                     args.first_window_weight,
+                    args.retries,
                 )
                 is None
             )

@@ -68,6 +68,20 @@ class RunSettings:
     loop: LoopConfig = field(default_factory=LoopConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     threads: int = 1
+    # civil-eval only: an episode stopped by a timing fault (see RETRIABLE) is run again
+    # from its reset, at most this many times in the whole run. The arm still stops under
+    # the jerk limits first, and every retry is recorded in the summary.
+    retries: int = 0
+
+    def __post_init__(self) -> None:
+        if self.retries < 0:
+            raise ValueError(f"retries must be >= 0, got {self.retries}")
+
+
+# Safety stops that say the machine fell behind (a stale camera or joint state, missed
+# deadlines), not that the policy or the robot did something wrong: on a loaded machine
+# they come and go. A driver that is gone, a signal or a NaN from the model end the run.
+RETRIABLE = ("stale_state", "stale_camera", "deadline_misses")
 
 
 @dataclass
@@ -79,6 +93,7 @@ class Summary:
     telemetry_dropped: int = 0
     stopped_by: str | None = None
     stop_detail: str = ""
+    retried: list[dict[str, Any]] = field(default_factory=list)  # episodes run again, and why
     per_episode: list[dict[str, Any]] = field(default_factory=list)
     tick_ms: list[float] = field(default_factory=list)
     jitter_ms: list[float] = field(default_factory=list)
@@ -107,6 +122,8 @@ class Summary:
             "deadline_misses": self.deadline_misses,
             "telemetry_dropped": self.telemetry_dropped,
             "stopped_by": self.stopped_by,
+            "retried": len(self.retried),
+            "retried_by": sorted({r["reason"] for r in self.retried}),
         }
         for stage, values in self.stage_ms.items():
             out[f"{stage}_ms_p50"] = pct(values, 50)
@@ -269,20 +286,40 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
             alive.is_set,
         )
         try:
-            for i, doc in enumerate(requests):
+            i, resets = 0, 0
+            while i < len(requests):
                 controller.stop_motion()
-                reply = _reset(session, keys, doc, seq=i + 1)
+                resets += 1
+                reply = _reset(session, keys, requests[i], seq=resets)
                 meta = json.loads(reply.message) if reply.message.startswith("{") else {}
-                time.sleep(0.05)
-                st, _ = status.get()
-                loop.wait_ready(
-                    after_driver_time=st.time
-                    if st is not None and st.episode == reply.episode
-                    else -1.0
-                )
-                outcome = loop.run_episode(
-                    reply.episode, gripper_closed=bool(meta.get("in_gripper"))
-                )
+                try:
+                    time.sleep(0.05)
+                    st, _ = status.get()
+                    loop.wait_ready(
+                        after_driver_time=st.time
+                        if st is not None and st.episode == reply.episode
+                        else -1.0
+                    )
+                    outcome = loop.run_episode(
+                        reply.episode, gripper_closed=bool(meta.get("in_gripper"))
+                    )
+                except SafetyStop as exc:
+                    if exc.reason not in RETRIABLE or len(summary.retried) >= settings.retries:
+                        raise
+                    if not controller.stop_motion():
+                        raise SafetyStop(
+                            exc.reason, f"{exc}; the arm did not come to rest"
+                        ) from None
+                    summary.retried.append({"index": i, "reason": exc.reason, "detail": str(exc)})
+                    log.warning("episode %d stopped (%s), arm at rest; running it again", i, exc)
+                    telemetry.put(
+                        Event(
+                            time.monotonic() - loop.t0,
+                            f"safety stop: {exc}; episode run again",
+                            level="WARN",
+                        )
+                    )
+                    continue
                 summary.episodes += 1
                 summary.successes += int(outcome.success)
                 summary.per_episode.append(
@@ -301,6 +338,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
                     "success" if outcome.success else "failure",
                     outcome.steps,
                 )
+                i += 1
         except SafetyStop as exc:
             summary.stopped_by = exc.reason
             summary.stop_detail = str(exc)

@@ -74,6 +74,7 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
         zenoh_config=args.zenoh_config,
         cameras=tuple(parse_camera(c) for c in args.camera),
         threads=args.threads,
+        retries=getattr(args, "retries", 0),  # civil-eval's option; civil-run never retries
     )
 
 

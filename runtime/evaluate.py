@@ -1,11 +1,17 @@
 """``civil-eval``: success rate of an exported policy on scenarios, through the full runtime.
 
     civil-eval --model DIR --task pick (--split test|train | --scenarios FILE) --episodes N
-               [--seed S] [--json] [--plot PATH]
+               [--seed S] [--retries N] [--json] [--plot PATH]
 
 It runs exactly what ``civil-run`` runs (a real driver over Zenoh, the ONNX models, the
 controller) and reports the success rate overall and separately for target regions seen
 and unseen in training: a table, a PNG plot, and with ``--json`` one JSON line.
+
+A safety stop stops the arm under the jerk limits and ends the evaluation with exit
+status 1, as in ``civil-run``. With ``--retries N``, an episode stopped because the machine
+fell behind (stale camera frames or joint states, missed deadlines) is instead run again
+from its reset, N times at most in the whole evaluation; the summary counts the retries
+and their reasons. Other stops (the driver lost, a signal, NaN from the model) always end it.
 """
 
 from __future__ import annotations
@@ -86,6 +92,13 @@ def main(argv: list[str] | None = None) -> int:
     add_run_arguments(p)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--plot", type=Path, help="PNG to write (default: eval-<task>-<split>.png here)")
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=0,
+        help="episodes stopped by a stale camera or state or missed deadlines to run again, "
+        "in all (default 0: the first safety stop ends the evaluation)",
+    )
     args = p.parse_args(argv)
     code, summary = run_command("civil-eval", args)
     if summary is None:
@@ -112,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
                         "unseen_episodes",
                         "successes",
                         "stopped_by",
+                        "retried",
+                        "retried_by",
                     )
                 }
             ),
@@ -128,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
             rate = s[rate_key]
             succ = round(rate * n) if rate is not None else 0
             print(f"{name:<10}{n:>10}{succ:>11}{'-' if rate is None else f'{rate:.2f}':>8}")
+        if s["retried"]:
+            print(f"episodes run again: {s['retried']} ({', '.join(s['retried_by'])})")
         print(f"plot: {out}")
     return code
 

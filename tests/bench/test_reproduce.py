@@ -159,3 +159,19 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     with pytest.raises(SystemExit) as exc:  # the same folder without the weight: refused
         reproduce.main(["--out", str(weighted), "--tasks", "light", "--dry-run"])
     assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
+
+
+def test_evaluations_run_again_episodes_a_loaded_machine_stopped(reproduce, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    steps = reproduce.Steps(out, dry_run=True)
+    run = reproduce.Run("pick", 40, 0, "civil")
+    folder = run.folder(out)
+    folder.mkdir(parents=True)
+    (folder / "civil.pt").write_bytes(b"trained")  # train and export done before
+    (folder / "civil").mkdir()
+    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, retries=3) is None
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert "would run civil-eval" in last and "--retries 3 --json" in last
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(out), "--retries", "-1", "--dry-run"])
+    assert exc.value.code == 2

@@ -132,7 +132,10 @@ def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None
     v = np.array([c.dq for c in cmds])
     assert len(v) > 10
     assert np.all(np.abs(v) <= FRANKA.dq_max + 1e-9)
-    acc = np.diff(v, axis=0) / period  # the controller's nominal cycle
+    # One controller cycle per seq. The watcher can miss commands (they reach it through
+    # the driver's router, which a paused driver holds up), so divide by the seq gap.
+    gaps = np.diff([c.seq for c in cmds])[:, None]
+    acc = np.diff(v, axis=0) / (gaps * period)  # the controller's nominal cycle
     assert np.all(np.abs(acc) <= FRANKA.ddq_max * (1 + 1e-6) + 1e-6), np.abs(acc).max(axis=0)
     assert np.allclose(v[-1], 0.0, atol=1e-4), "the last command is not rest"
     # The arm follows its last command with the simulator's lag, which on a loaded machine
@@ -223,13 +226,52 @@ def test_a_model_returning_nan_stops_the_arm_within_limits(tmp_path: Path) -> No
     d = start_driver(robot="nanbot")
     try:
         w = Watch(d)
-        summary = run(_attach(d, model, episodes=1))
+        summary = run(_attach(d, model, episodes=1, retries=3))
         time.sleep(0.5)
         assert summary.stopped_by == "model_nan", summary.stop_detail
+        assert summary.retried == []  # a fault of the model is never run again
         _assert_stopped_within_limits(w)
         w.close()
     finally:
         d.stop()
+
+
+def test_an_episode_stopped_by_a_paused_driver_is_run_again_with_retries() -> None:
+    """A driver frozen for a second mid-episode (as a loaded machine can) makes its joint
+    states and frames stale: the arm stops under the limits, and with retries the episode
+    is run again from its reset and the evaluation ends with every episode done."""
+    d = start_driver(robot="pausebot")
+    try:
+        w = Watch(d)
+
+        def moving() -> bool:  # the policy is driving the arm: an episode is under way
+            return any(np.abs(c.dq).max() > 0.05 for c in w.commands[-25:])
+
+        def pause_once() -> None:
+            deadline = time.monotonic() + 120.0
+            while not moving() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            os.kill(d.proc.pid, signal.SIGSTOP)
+            time.sleep(1.2)
+            os.kill(d.proc.pid, signal.SIGCONT)
+
+        threading.Thread(target=pause_once, daemon=True).start()
+        summary = run(_attach(d, SHIPPED_MODEL, episodes=2, seed=3, retries=3))
+        assert summary.stopped_by is None, summary.stop_detail
+        assert summary.episodes == 2 and len(summary.per_episode) == 2
+        assert len(summary.retried) >= 1, summary.retried  # the pause; a loaded machine may add one
+        assert summary.retried[0]["reason"] in ("stale_state", "stale_camera", "deadline_misses")
+        assert summary.as_json()["retried"] == 1
+        time.sleep(0.5)
+        _assert_stopped_within_limits(w)
+        w.close()
+    finally:
+        d.stop()
+
+
+def test_retries_must_not_be_negative() -> None:
+    with pytest.raises(ValueError, match="retries must be >= 0"):
+        RunSettings(retries=-1)
 
 
 def test_sigterm_stops_the_arm_and_exits_nonzero() -> None:
