@@ -115,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
         "over the training frames (default: the preset's)",
     )
     p.add_argument(
+        "--pooled",
+        action=argparse.BooleanOptionalAction,
+        help="whether the small CNN's head also sees the batch-normalised global average "
+        "of its last feature map (default: the preset's, yes)",
+    )
+    p.add_argument(
         "--first-window-weight",
         type=float,
         help="weight in L_policy of each demonstration's first window, where only the "
@@ -185,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["first_window_weight"] = args.first_window_weight
         if args.precise_norm is not None:
             overrides["precise_norm"] = args.precise_norm
+        if args.pooled is not None:
+            overrides["pooled"] = args.pooled
         phase1_from = None
         if args.phase2_from is not None:
             phase1_from = load_checkpoint(args.phase2_from)

@@ -505,7 +505,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     first, again = tmp_path / "first.pt", tmp_path / "again.pt"
     data = str(tiny_pick_dataset)
     common = ["--no-progress", "--threads", "1"]
-    fresh = [*common, "--no-precise-norm"]  # --phase2-from takes it from the checkpoint
+    # --phase2-from takes these from the checkpoint; the first model has no pooled features
+    fresh = [*common, "--no-precise-norm", "--no-pooled"]
     r = _civil_train(data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh)
     assert r.returncode == 0, r.stderr[-2000:]
     r = _civil_train(
@@ -526,6 +527,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     a, b = load_checkpoint(first), load_checkpoint(again)
     assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 2
     assert b.config.phase2_policy_weight == 0.5
+    assert a.config.model.pooled is False and b.config.model.pooled is False
     match = b.history["train_policy_match"]
     assert np.isnan(match[:2]).all() and np.isfinite(match[2:]).all() and min(match[2:]) > 0
     assert (
@@ -547,6 +549,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     for extra, message in (
         (["--phase2-from", str(first), "--epochs", "5"], "--epochs cannot change it"),
         (["--phase2-from", str(first), "--seed", "4"], "trained with --seed 0"),
+        (["--phase2-from", str(first), "--pooled"], "--pooled cannot change it"),
         (["--phase2-from", str(bc)], "method bc has no phase 2"),
         (["--phase2-from", str(tmp_path / "none.pt")], "no such file"),
     ):
