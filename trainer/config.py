@@ -73,6 +73,11 @@ class ModelConfig:
     # which keypoint positions carry only weakly at initialisation (docs/RESULTS.md,
     # eleventh round). Checkpoints from before it have none.
     pooled: bool = True
+    # ...but the explicit features (where the marked objects are) come from the keypoints
+    # alone; only the implicit ones also see the pooled average. On pick (seed 0) the
+    # explicit head that saw it was off by a median 60-150 mm on the frames of closed-loop
+    # test rollouts, 19 mm without it (docs/RESULTS.md, fourteenth round).
+    explicit_from_keypoints: bool = True
     grasp_point: bool = True  # the state token also sees the grasp point (forward kinematics)
     # What the action network predicts: joint velocities, or the grasp point's twist (the
     # paper's simulation actions) turned into joint velocities by resolved-rate control
@@ -147,6 +152,7 @@ class ModelConfig:
             if key in d:
                 d[key] = tuple(d[key])
         d.setdefault("pooled", False)  # saved before the pooled features existed
+        d.setdefault("explicit_from_keypoints", False)  # and before their split head
         return cls(**d)
 
 

@@ -62,7 +62,9 @@ class SmallCNN(nn.Module):
     With ``pooled`` the head also sees the global average of the last feature map,
     batch-normalised: an appearance feature (is the bulb yellow?) that varies across images
     from initialisation on, where a keypoint's position moves by a fraction of a pixel when
-    an object of a few pixels changes colour.
+    an object of a few pixels changes colour. With ``explicit_dim`` the first that many
+    outputs (the explicit features) come from a head of their own that sees the keypoints
+    only, so where an object is does not move with how the whole image looks.
     """
 
     def __init__(
@@ -72,6 +74,7 @@ class SmallCNN(nn.Module):
         keypoints: int,
         out_dim: int,
         pooled: bool = False,
+        explicit_dim: int = 0,
     ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
@@ -87,10 +90,11 @@ class SmallCNN(nn.Module):
         self.keypoints = nn.Conv2d(c_in, keypoints, 1)
         self.softmax = SpatialSoftmax(keypoints)
         self.pool_norm = nn.BatchNorm1d(c_in) if pooled else None
+        if not 0 <= explicit_dim < out_dim:
+            raise ValueError(f"explicit_dim must be in [0, {out_dim}), got {explicit_dim}")
+        self.explicit_head = _mlp(2 * keypoints, explicit_dim) if pooled and explicit_dim else None
         head_in = 2 * keypoints + (c_in if pooled else 0)
-        self.head = nn.Sequential(
-            nn.Linear(head_in, 256), nn.ReLU(inplace=True), nn.Linear(256, out_dim)
-        )
+        self.head = _mlp(head_in, out_dim - (explicit_dim if self.explicit_head else 0))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.body(x)
@@ -98,7 +102,14 @@ class SmallCNN(nn.Module):
         if self.pool_norm is None:
             return self.head(points)
         pooled = self.pool_norm(f.float().mean(dim=(2, 3)))
-        return self.head(torch.cat([points, pooled], dim=1))
+        rest = self.head(torch.cat([points, pooled], dim=1))
+        if self.explicit_head is None:
+            return rest
+        return torch.cat([self.explicit_head(points), rest], dim=1)
+
+
+def _mlp(d_in: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, 256), nn.ReLU(inplace=True), nn.Linear(256, d_out))
 
 
 class BasicBlock(nn.Module):
@@ -179,14 +190,21 @@ class ResNet18(nn.Module):
 class ImageEncoder(nn.Module):
     """uint8 camera image (B, H, W, 3) -> features (B, out_dim)."""
 
-    def __init__(self, cfg: ModelConfig, size: tuple[int, int], out_dim: int) -> None:
+    def __init__(
+        self, cfg: ModelConfig, size: tuple[int, int], out_dim: int, explicit_dim: int = 0
+    ) -> None:
         super().__init__()
         self.size = tuple(size)
         if cfg.encoder == "resnet18":
             self.net: nn.Module = ResNet18(out_dim)
         else:
             self.net = SmallCNN(
-                cfg.cnn_channels, cfg.cnn_strides, cfg.keypoints, out_dim, cfg.pooled
+                cfg.cnn_channels,
+                cfg.cnn_strides,
+                cfg.keypoints,
+                out_dim,
+                cfg.pooled,
+                explicit_dim if cfg.explicit_from_keypoints else 0,
             )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -296,7 +314,9 @@ class Encoders(nn.Module):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.marker_dim = cfg.marker_dim
-        self.static = ImageEncoder(cfg, cfg.static_size, cfg.marker_dim + cfg.static_implicit_dim)
+        self.static = ImageEncoder(
+            cfg, cfg.static_size, cfg.marker_dim + cfg.static_implicit_dim, cfg.marker_dim
+        )
         self.ego = ImageEncoder(cfg, cfg.ego_size, cfg.ego_dim)
 
     def forward(

@@ -8,7 +8,7 @@ import torch
 
 from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, preset
 from civil.trainer.kinematics import FrankaKinematics
-from civil.trainer.model import CivilModel, Policy, ResNet18
+from civil.trainer.model import CivilModel, Policy, ResNet18, SmallCNN
 from civil.trainer.train import explicit_loss, masked
 
 
@@ -192,6 +192,34 @@ def test_models_saved_before_the_pooled_features_load_without_them() -> None:
         for pooled in (False, True)
     }
     assert widths == {False: 64, True: 128}
+
+
+def test_the_explicit_features_see_the_keypoints_and_not_the_pooled_average() -> None:
+    """Where a marked object is comes from the keypoints alone; how the image looks (the
+    pooled average) reaches only the implicit features (docs/RESULTS.md, fourteenth round)."""
+    small = dict(static_size=(64, 64), ego_size=(48, 48))
+    cfg = ModelConfig(**small)
+    assert cfg.explicit_from_keypoints and preset("fast", "civil").model.explicit_from_keypoints
+    torch.manual_seed(0)
+    enc = CivilModel(cfg, with_causal=False).encoders.eval()
+    static = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (4, 64, 64, 3), np.uint8))
+    ego = torch.zeros((4, 48, 48, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        explicit, implicit, _ = enc(static, ego)
+        norm = enc.static.net.pool_norm
+        norm.bias += 5.0  # the pooled average looks different; the keypoints are the same
+        explicit2, implicit2, _ = enc(static, ego)
+    assert explicit.shape == (4, cfg.marker_dim)
+    assert torch.equal(explicit, explicit2)
+    assert (implicit - implicit2).abs().max() > 1e-3
+    old = cfg.to_dict()
+    del old["explicit_from_keypoints"]  # saved before the split head: one head for both
+    before = ModelConfig.from_dict(old)
+    assert not before.explicit_from_keypoints
+    net = CivilModel(before, with_causal=False).encoders.static.net
+    assert net.explicit_head is None and net.head[-1].out_features == cfg.marker_dim + 32
+    with pytest.raises(ValueError, match="explicit_dim"):
+        SmallCNN((32,), (2,), 8, 6, pooled=True, explicit_dim=6)
 
 
 def _square_images(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
