@@ -16,7 +16,8 @@ regions reported apart. Every step is the project's own command line, run as a s
 ``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
 the preset's batching, ``chunk``, whether its small CNN has the pooled features and
-whether its BatchNorm statistics are recomputed before each validation) in
+whether its BatchNorm statistics are recomputed before each validation, and whether the
+explicit features come from the keypoints alone) in
 ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
 changes the speed, not the schedule, and is not recorded; nor is ``--retries``, how many
@@ -446,6 +447,8 @@ def main(argv: list[str] | None = None) -> int:
             recipe["pooled"] = True
         if preset_cfg.precise_norm:  # and before precise BatchNorm
             recipe["precise_norm"] = True
+        if preset_cfg.model.explicit_from_keypoints:  # and before the explicit head of its own
+            recipe["explicit_from_keypoints"] = True
         problem = check_recipe(args.out, recipe)
         if problem:
             p.error(problem)

@@ -145,7 +145,7 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     )
     recorded = json.loads((weighted / "recipe.json").read_text())
     assert recorded["first_window_weight"] == 10.0 and recorded["pooled"] is True
-    assert recorded["precise_norm"] is True
+    assert recorded["precise_norm"] is True and recorded["explicit_from_keypoints"] is True
     before = tmp_path / "before-pooled"  # a folder trained without the pooled features
     reproduce.check_recipe(before, {"epochs": None, "chunk": 4})
     with pytest.raises(SystemExit) as exc:
@@ -156,6 +156,13 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     with pytest.raises(SystemExit) as exc:
         reproduce.main(["--out", str(lagging), "--tasks", "light", "--dry-run"])
     assert exc.value.code == 2 and "'precise_norm': True" in capsys.readouterr().err
+    one_head = tmp_path / "one-head"  # and one whose explicit features saw the pooled average
+    reproduce.check_recipe(
+        one_head, {"epochs": None, "chunk": 4, "pooled": True, "precise_norm": True}
+    )
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(one_head), "--tasks", "light", "--dry-run"])
+    assert exc.value.code == 2 and "'explicit_from_keypoints': True" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # the same folder without the weight: refused
         reproduce.main(["--out", str(weighted), "--tasks", "light", "--dry-run"])
     assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
