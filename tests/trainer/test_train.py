@@ -250,10 +250,11 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
         static, ego, batch, frames
     )
     l_policy.backward()
-    head = model.encoders.static.net.head[-1].weight.grad  # rows: [explicit, implicit]
-    d_b = cfg.model.marker_dim
-    assert head[d_b:].abs().sum() > 0  # the implicit features learn from the policy either way
-    assert (head[:d_b].abs().sum() == 0) == detach
+    net = model.encoders.static.net  # the explicit features have a head of their own
+    implicit = net.head[-1].weight.grad
+    explicit = net.explicit_head[-1].weight.grad
+    assert implicit.abs().sum() > 0  # the implicit features learn from the policy either way
+    assert (explicit is None or explicit.abs().sum() == 0) == detach
 
 
 def test_the_first_window_weight_weighs_each_demonstrations_first_window(
@@ -430,7 +431,7 @@ def test_feature_variance_is_per_feature_and_floored(tiny_pick_dataset: Path) ->
     frames = load_frames(tiny_pick_dataset)
     model = CivilModel(cfg.model, with_causal=True).eval()
     with torch.no_grad():  # one implicit feature made constant: its variance is floored
-        model.encoders.static.net.head[-1].weight[cfg.model.marker_dim] = 0.0
+        model.encoders.static.net.head[-1].weight[0] = 0.0  # the implicit head's first row
     pool = episode_frames(frames.episodes, [0, 1, 2])
     var = feature_variance(model.encoders, frames, pool, False, np.random.default_rng(0))
     dims = (cfg.model.marker_dim, cfg.model.static_implicit_dim, cfg.model.ego_dim)
