@@ -92,9 +92,10 @@ class SmallCNN(nn.Module):
         self.pool_norm = nn.BatchNorm1d(c_in) if pooled else None
         if not 0 <= explicit_dim < out_dim:
             raise ValueError(f"explicit_dim must be in [0, {out_dim}), got {explicit_dim}")
-        self.explicit_head = _mlp(2 * keypoints, explicit_dim) if pooled and explicit_dim else None
+        split = explicit_dim if pooled else 0  # without the pooled average one head serves
+        self.explicit_head = _mlp(2 * keypoints, split) if split else None
         head_in = 2 * keypoints + (c_in if pooled else 0)
-        self.head = _mlp(head_in, out_dim - (explicit_dim if self.explicit_head else 0))
+        self.head = _mlp(head_in, out_dim - split)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.body(x)
