@@ -261,7 +261,7 @@ def test_an_episode_stopped_by_a_paused_driver_is_run_again_with_retries() -> No
         assert summary.episodes == 2 and len(summary.per_episode) == 2
         assert len(summary.retried) >= 1, summary.retried  # the pause; a loaded machine may add one
         assert summary.retried[0]["reason"] in ("stale_state", "stale_camera", "deadline_misses")
-        assert summary.as_json()["retried"] == 1
+        assert summary.as_json()["retried"] == len(summary.retried)
         time.sleep(0.5)
         _assert_stopped_within_limits(w)
         w.close()
