@@ -10,6 +10,11 @@ masked images and from the causal encoders c_lambda on unmasked ones (what the r
 runs), and L_causal, the normalised MSE between the two encoders' features. It also gives, per
 split, the R^2 of f_psi's explicit positions against the readings (x y z of each marker,
 camera frame): 1 is exact, 0 no better than the training mean.
+
+These are recorded frames only. The frames of a model's own rollouts can differ from them:
+a pick model whose explicit error was 16-24 mm here was 150 mm off in closed loop. For the
+error on those frames, run ``bench/distractor.py`` on the exported model (its
+``marker_error_mm_median``).
 """
 
 from __future__ import annotations
