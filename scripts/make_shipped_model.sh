@@ -8,10 +8,12 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 work="${1:-runs/shipped}"
 mkdir -p "$work"
-civil-collect --task pick --episodes 40 --play 40 --seed 0 --split train --out "$work/pick.hdf5" --append
+civil-collect --task pick --episodes 40 --play 40 --seed 20000 --split train --out "$work/pick.hdf5" --append
 civil-data check "$work/pick.hdf5"
-# The same command as bench/reproduce.py's pick / 40 demonstrations / seed 0 CIVIL run.
-civil-train "$work/pick.hdf5" --method civil --preset fast --demos 40 --seed 0 --out "$work/civil.pt"
+# The same data and command as the seed-2 CIVIL run of
+# `bench/reproduce.py --tasks pick --demos 40 --epochs 100 --threads 1` (docs/RESULTS.md,
+# fifteenth round): collection seed 20000, training seed 2, 100 phase-1 epochs, one thread.
+civil-train "$work/pick.hdf5" --method civil --preset fast --demos 40 --seed 2 --epochs 100 --threads 1 --out "$work/civil.pt"
 rm -rf "$work/export"
 civil-export "$work/civil.pt" --out "$work/export"
 civil-export --check "$work/export"
