@@ -33,7 +33,7 @@ def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None
     assert summary["episodes"] == 3
     assert sum(summary[f"closed_{k}"] for k in distractor.OUTCOMES) == pytest.approx(1.0)
     # The shipped model's explicit features place the block within a few centimetres in
-    # most episodes (the first of these scenarios is one it fails, 9 cm off).
+    # most episodes (the current model: 9 mm median on these three, all of them successes).
     assert summary["marker_error_mm_median"] < 50
 
 
