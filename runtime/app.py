@@ -84,6 +84,24 @@ class RunSettings:
 RETRIABLE = ("stale_state", "stale_camera", "deadline_misses")
 
 
+def _target_xy(scenario: dict[str, Any]) -> list[float] | None:
+    """Where a scenario (the driver's reset reply) puts its target object on the table;
+    None if the reply does not say (another driver's reply, a scene without the target)."""
+    scene = scenario.get("scene")
+    objects = scene.get("objects") if isinstance(scene, dict) else None
+    for obj in objects if isinstance(objects, list) else []:
+        if not isinstance(obj, dict) or obj.get("name") != scenario.get("target"):
+            continue
+        pos = obj.get("position")
+        if (
+            isinstance(pos, list)
+            and len(pos) >= 2
+            and all(isinstance(v, float | int) for v in pos[:2])
+        ):
+            return [float(pos[0]), float(pos[1])]
+    return None
+
+
 @dataclass
 class Summary:
     episodes: int = 0
@@ -330,6 +348,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
                         "seconds": outcome.seconds,
                         "seen": meta.get("seen"),
                         "seed": meta.get("seed"),
+                        "target_xy": _target_xy(meta),
                     }
                 )
                 log.info(

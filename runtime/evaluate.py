@@ -5,7 +5,9 @@
 
 It runs exactly what ``civil-run`` runs (a real driver over Zenoh, the ONNX models, the
 controller) and reports the success rate overall and separately for target regions seen
-and unseen in training: a table, a PNG plot, and with ``--json`` one JSON line.
+and unseen in training: a table, a PNG plot, and with ``--json`` one JSON line, which
+also lists each episode (scenario seed, seen or not, success, steps, and where the target
+stood on the table, x y in metres) to map successes against the training regions.
 
 A safety stop stops the arm under the jerk limits and ends the evaluation with exit
 status 1, as in ``civil-run``. With ``--retries N``, an episode stopped because the machine
@@ -128,6 +130,12 @@ def main(argv: list[str] | None = None) -> int:
                         "retried",
                         "retried_by",
                     )
+                }
+                | {
+                    "per_episode": [
+                        {k: e[k] for k in ("seed", "seen", "success", "steps", "target_xy")}
+                        for e in summary.per_episode
+                    ]
                 }
             ),
             flush=True,

@@ -1,0 +1,57 @@
+"""civil-eval end to end: the shipped model on test scenarios through the full runtime, its
+summary, each episode's record and the plot."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+from civil.sim_robot.tasks import sample_scenario
+
+
+def civil_eval(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "civil.runtime.evaluate", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_eval_reports_each_episode_where_its_target_stood(tmp_path: Path) -> None:
+    plot = tmp_path / "eval.png"
+    r = civil_eval(
+        "--robot", "sim", "--split", "test", "--seed", "500003", "--episodes", "2",
+        "--plot", str(plot), "--retries", "3", "--json",
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads([line for line in r.stdout.splitlines() if line.startswith("{")][-1])
+    eps = s["per_episode"]
+    assert [e["seed"] for e in eps] == [500003, 500004] and s["episodes"] == 2
+    for e in eps:
+        scenario = sample_scenario("pick", "test", e["seed"])
+        target = next(o for o in scenario.scene.objects if o.name == scenario.target)
+        assert e["seen"] is scenario.seen
+        assert e["target_xy"] == [float(v) for v in target.position[:2]]
+        assert 0 < e["steps"] <= 200  # 20 s at the policy's 10 Hz
+    assert s["successes"] == sum(e["success"] for e in eps)
+    assert s["seen_episodes"] == sum(e["seen"] for e in eps)
+    assert s["seen_episodes"] + s["unseen_episodes"] == 2
+    img = cv2.imread(str(plot))
+    assert img is not None and img.shape == (320, 480, 3)
+
+
+def test_eval_of_a_missing_model_is_one_line_and_nonzero(tmp_path: Path) -> None:
+    r = civil_eval(
+        "--robot", "sim", "--model", str(tmp_path / "none"), "--episodes", "1", timeout=60
+    )
+    assert r.returncode != 0
+    lines = [
+        line for line in r.stderr.strip().splitlines() if line and "pybullet build" not in line
+    ]
+    assert len(lines) == 1 and "civil-eval" in lines[0], r.stderr
+    assert not (tmp_path / "none").exists()
