@@ -78,6 +78,12 @@ class Region:
     def sample(self, rng: np.random.Generator) -> tuple[float, float]:
         return float(rng.uniform(*self.x)), float(rng.uniform(*self.y))
 
+    def distance(self, p: tuple[float, ...] | np.ndarray) -> float:
+        """How far (m) a point of the table lies outside the rectangle; 0 inside it."""
+        dx = max(self.x[0] - p[0], 0.0, p[0] - self.x[1])
+        dy = max(self.y[0] - p[1], 0.0, p[1] - self.y[1])
+        return math.hypot(dx, dy)
+
 
 # Where targets may be. "seen" regions are the train distributions'.
 TABLE = Region(x=(0.40, 0.64), y=(-0.25, 0.25))
@@ -85,6 +91,9 @@ PICK_SEEN = (Region(x=(0.40, 0.55), y=(0.12, 0.25)), Region(x=(0.40, 0.55), y=(-
 PICK_OFFSET = (0.10, 0.0)  # the green block's offset from the red block in training
 LIGHT_SEEN = (Region(x=(0.42, 0.58), y=(0.08, 0.25)), Region(x=(0.42, 0.58), y=(-0.25, -0.08)))
 STACK_SEEN = Region(x=(0.45, 0.57), y=(-0.22, 0.22))
+# Where each task's training scenarios put the target; a test scenario is "seen" if its
+# target stands in one of these.
+SEEN_REGIONS = {"pick": PICK_SEEN, "light": LIGHT_SEEN, "stack": (STACK_SEEN,)}
 
 
 @dataclass(frozen=True)

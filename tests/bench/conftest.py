@@ -66,6 +66,11 @@ def gate_probe() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
+def success_map() -> ModuleType:
+    return load_bench("success_map")
+
+
+@pytest.fixture(scope="module")
 def tiny_light_dataset(tmp_path_factory) -> Path:
     """4 light demonstrations and 1 play episode, collected for real."""
     from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder

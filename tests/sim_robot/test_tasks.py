@@ -8,12 +8,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from civil.sim_robot.annotate import apply_mask, boxes, marker_readings, mask_from_boxes, visible
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.expert import ScriptedExpert
 from civil.sim_robot.tasks import (
     PICK_OFFSET,
+    PICK_SEEN,
     TASKS,
     TOY_OFF_RGBA,
     TOY_ON_RGBA,
@@ -233,3 +236,19 @@ def test_masked_images_keep_the_robot_only_when_asked(keep_robot: bool) -> None:
         assert ball.any() and rows["static_mask"][ball].max() == 0
     finally:
         e.close()
+
+
+@given(
+    st.floats(0.2, 0.8),
+    st.floats(-0.5, 0.5),
+    st.floats(0.0, 1.0),
+    st.floats(0.0, 1.0),
+)
+def test_distance_from_a_region_is_to_its_nearest_point(x, y, u, v) -> None:
+    r = PICK_SEEN[0]
+    d = r.distance((x, y))
+    assert (d == 0.0) is r.contains((x, y), tol=0.0)
+    nearest = (min(max(x, r.x[0]), r.x[1]), min(max(y, r.y[0]), r.y[1]))
+    assert r.contains(nearest) and math.isclose(d, math.dist((x, y), nearest), abs_tol=1e-12)
+    inside = (r.x[0] + u * (r.x[1] - r.x[0]), r.y[0] + v * (r.y[1] - r.y[0]))
+    assert d <= math.dist((x, y), inside) + 1e-12  # no point of the region is nearer
