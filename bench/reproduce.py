@@ -184,6 +184,8 @@ def check_recipe(out: Path, recipe: dict) -> str | None:
     path = out / "recipe.json"
     if path.exists():
         recorded = json.loads(path.read_text())
+        if recorded.get("epochs", 0) is None:  # recorded as "the preset's" when that was 50
+            recorded["epochs"] = 50
         if recorded != recipe:
             return f"{out} was trained with {recorded}, not {recipe}: use another --out"
         return None
@@ -440,7 +442,9 @@ def main(argv: list[str] | None = None) -> int:
             p.error(str(exc))
     if not args.report_only:
         preset_cfg = TrainConfig()
-        recipe = {"epochs": args.epochs, "chunk": preset_cfg.chunk}
+        # the phase-1 epochs the runs train for: --epochs, or the preset's
+        epochs = preset_cfg.epochs if args.epochs is None else args.epochs
+        recipe = {"epochs": epochs, "chunk": preset_cfg.chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
             recipe["first_window_weight"] = args.first_window_weight
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it

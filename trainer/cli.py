@@ -52,7 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=PRESETS, default="fast")
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (model.pt)")
     p.add_argument(
-        "--epochs", type=int, help="phase-1 epochs (phase 2 scales with it unless given)"
+        "--epochs",
+        type=int,
+        help="phase-1 epochs (default: the preset's, fast 100, paper 500; phase 2 scales "
+        "with it unless given)",
     )
     p.add_argument("--phase2-epochs", type=int)
     p.add_argument("--batch", type=int, help="windows (phase 1) or frames (phase 2) per batch")

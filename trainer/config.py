@@ -161,8 +161,13 @@ class TrainConfig:
     method: str = "civil"
     preset: str = "fast"
     model: ModelConfig = field(default_factory=ModelConfig)
-    epochs: int = 50  # phase 1
-    phase2_epochs: int = 10  # phase 2 converged within 6 epochs on 40 pick demos (docs/RESULTS.md)
+    # Phase 1. At 50, pick's CIVIL of seed 0 had 0.50 and its first windows' validation
+    # MSE was 1.19; at 100, 0.64 and 0.13, and two of three seeds kept an epoch past 90
+    # (docs/RESULTS.md, fifteenth round). The learning rate halves every 20 epochs.
+    epochs: int = 100
+    # Phase 2 converged within 6 epochs on 40 pick demos (docs/RESULTS.md); scaled with
+    # phase 1 as ``civil-train --epochs`` scales it.
+    phase2_epochs: int = 20
     # Windows (phase 1) or frames (phase 2) per batch. 40 demonstrations are ~1500 frames:
     # at 128 phase 2 got 24 steps an epoch and its causal encoders missed the block by
     # 54 mm (median); at 32, 9 mm, in the same time (docs/RESULTS.md).

@@ -168,6 +168,24 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
 
 
+def test_a_folder_made_when_the_preset_trained_50_epochs_resumes_only_at_50(
+    reproduce, tmp_path: Path, capsys
+) -> None:
+    """Folders recorded "epochs": null for the preset's default, which was 50 then: they
+    resume with --epochs 50 and are refused at the preset's 100 (no mixed schedules)."""
+    old = tmp_path / "old"
+    keys = {"chunk": 4, "pooled": True, "precise_norm": True, "explicit_from_keypoints": True}
+    reproduce.check_recipe(old, {"epochs": None, **keys})
+    args = ["--out", str(old), "--tasks", "pick", "--seeds", "0", "--methods", "bc", "--dry-run"]
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(args)
+    assert exc.value.code == 2 and "'epochs': 100" in capsys.readouterr().err
+    assert reproduce.main([*args, "--epochs", "50"]) == 0
+    new = tmp_path / "new"
+    assert reproduce.main(["--out", str(new), *args[2:]]) == 0
+    assert json.loads((new / "recipe.json").read_text())["epochs"] == 100  # the preset's, named
+
+
 def test_evaluations_run_again_episodes_a_loaded_machine_stopped(reproduce, tmp_path: Path) -> None:
     out = tmp_path / "out"
     steps = reproduce.Steps(out, dry_run=True)
