@@ -3,23 +3,17 @@ summary, each episode's record and the plot."""
 
 from __future__ import annotations
 
-import json
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 
 from civil.sim_robot.tasks import sample_scenario
+from tests.runtime.test_run import last_json, run_module
 
 
 def civil_eval(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "civil.runtime.evaluate", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return run_module("civil.runtime.evaluate", *args, timeout=timeout)
 
 
 def test_eval_reports_each_episode_where_its_target_stood(tmp_path: Path) -> None:
@@ -29,7 +23,7 @@ def test_eval_reports_each_episode_where_its_target_stood(tmp_path: Path) -> Non
         "--plot", str(plot), "--retries", "3", "--json",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
-    s = json.loads([line for line in r.stdout.splitlines() if line.startswith("{")][-1])
+    s = last_json(r.stdout)
     eps = s["per_episode"]
     assert [e["seed"] for e in eps] == [500003, 500004] and s["episodes"] == 2
     for e in eps:

@@ -25,13 +25,14 @@ from civil.runtime.transport import Latest, open_client_session
 from tests.conftest import DriverProcess, start_driver
 
 
-def civil_run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+def run_module(module: str, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "civil.runtime.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
+        [sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=timeout
     )
+
+
+def civil_run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return run_module("civil.runtime.cli", *args, timeout=timeout)
 
 
 def last_json(out: str) -> dict:
