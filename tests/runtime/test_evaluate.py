@@ -49,3 +49,23 @@ def test_eval_of_a_missing_model_is_one_line_and_nonzero(tmp_path: Path) -> None
     ]
     assert len(lines) == 1 and "civil-eval" in lines[0], r.stderr
     assert not (tmp_path / "none").exists()
+
+
+def test_a_reply_that_does_not_place_its_target_gives_no_position() -> None:
+    from civil.runtime.app import _target_xy
+
+    block = {"name": "red block", "position": [0.5, -0.1, 0.025]}
+    assert _target_xy({"target": "red block", "scene": {"objects": [block]}}) == [0.5, -0.1]
+    for reply in (
+        {},  # another driver's reply
+        {"target": "red block", "scene": [block]},
+        {"target": "red block", "scene": {"objects": "red block"}},
+        {"target": "blue block", "scene": {"objects": [block]}},
+        {
+            "target": "red block",
+            "scene": {"objects": [{"name": "red block", "position": ["x", 1]}]},
+        },
+        {"target": "red block", "scene": {"objects": [{"name": "red block", "position": [0.5]}]}},
+        {"target": "red block", "scene": {"objects": [None, 3]}},
+    ):
+        assert _target_xy(reply) is None, reply
