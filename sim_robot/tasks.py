@@ -96,6 +96,11 @@ STACK_SEEN = Region(x=(0.45, 0.57), y=(-0.22, 0.22))
 SEEN_REGIONS = {"pick": PICK_SEEN, "light": LIGHT_SEEN, "stack": (STACK_SEEN,)}
 
 
+def is_seen(task: str, xy: tuple[float, ...]) -> bool:
+    """Whether a target at ``xy`` stands where the task's training scenarios put it."""
+    return any(r.contains(xy) for r in SEEN_REGIONS[task])
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One episode's initial conditions, and what the human says and marks in it."""
@@ -349,7 +354,7 @@ def _pick(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         _ball("red ball", place.sample(), RED),
         *_lamp(light_on),
     )
-    seen = any(r.contains(red) for r in PICK_SEEN)
+    seen = is_seen("pick", red)
     return Scenario(
         task="pick",
         split=split,
@@ -395,7 +400,7 @@ def _light(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         scene=Scene(objects=objects, name=f"light-{split}-{seed}"),
         light_on=light_on,
         target=target,
-        seen=any(r.contains(target_xy) for r in LIGHT_SEEN),
+        seen=is_seen("light", target_xy),
         marked=("green button", "blue button"),
         prompts=LIGHT_PROMPTS[int(rng.integers(len(LIGHT_PROMPTS)))],
     )
@@ -426,7 +431,7 @@ def _stack(split: str, seed: int, rng: np.random.Generator) -> Scenario:
         scene=Scene(objects=objects, name=f"stack-{split}-{seed}"),
         light_on=light_on,
         target=target,
-        seen=STACK_SEEN.contains(blue if light_on else pink),
+        seen=is_seen("stack", blue if light_on else pink),
         marked=("blue block", "pink block"),
         prompts=STACK_PROMPTS[int(rng.integers(len(STACK_PROMPTS)))],
         in_gripper="red block",
