@@ -57,6 +57,7 @@ from civil.sim_robot.world import (
 
 log = logging.getLogger(__name__)
 
+_CAMERA_JOIN_S = 0.1  # s: two frames render in about 50 ms
 REST_VELOCITY = 1e-3  # rad/s: below this on every joint the arm counts as at rest
 _MAX_SAMPLES = 1_000_000  # latency samples kept for the statistics
 
@@ -250,7 +251,13 @@ class SimDriver:
     def close(self) -> None:
         self._stop.set()
         if self._camera_thread is not None and self._camera_thread.is_alive():
-            self._camera_thread.join(timeout=0.5)
+            # Once stopped, the camera thread ends after the frame it is rendering; but while the
+            # render process is still starting (a signal right after start-up) it waits on it for
+            # as long as that takes. Ending the process closes its pipe and so ends that wait.
+            self._camera_thread.join(timeout=_CAMERA_JOIN_S)
+            if self._camera_thread.is_alive() and self._render is not None:
+                self._render.terminate()
+                self._camera_thread.join(timeout=_CAMERA_JOIN_S)
         if self._render is not None:
             self._render.close()
         counter = self._commands.counter

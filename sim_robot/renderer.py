@@ -85,6 +85,11 @@ class RenderProcess:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
+    def terminate(self) -> None:
+        """End the process now; a thread blocked in :meth:`render` gets ``EOFError``."""
+        self._proc.terminate()
+        self._proc.join(timeout=1.0)
+
     def close(self, timeout: float = 0.5) -> None:
         with contextlib.suppress(OSError):
             self._conn.send(("quit", None))

@@ -206,6 +206,40 @@ def test_driver_exits_within_a_second_on_signals(sig: str) -> None:
     assert took < 1.0
 
 
+def test_terminating_the_render_process_ends_a_render_waiting_on_it() -> None:
+    """How the driver shuts down promptly when signalled while its render process starts."""
+    import pybullet as pb
+
+    from civil.sim_robot.renderer import RenderProcess
+    from civil.sim_robot.tasks import sample_scenario
+    from civil.sim_robot.world import World
+
+    scene = sample_scenario("pick", "test", 0).scene
+    client = pb.connect(pb.DIRECT)
+    poses = World.create(client, scene).poses()
+    pb.disconnect(client)
+    render = RenderProcess(scene)
+    raised: list[BaseException] = []
+
+    def first_frame() -> None:
+        try:
+            render.render(poses)
+        except (EOFError, OSError) as exc:
+            raised.append(exc)
+
+    waiter = threading.Thread(target=first_frame)
+    waiter.start()
+    time.sleep(0.05)  # the process is still importing, the thread blocked on its first frame
+    t0 = time.monotonic()
+    render.terminate()
+    waiter.join(timeout=2.0)
+    took = time.monotonic() - t0
+    render.close()
+    assert not waiter.is_alive() and len(raised) == 1
+    assert not render.alive
+    assert took < 0.5
+
+
 def test_reset_accepts_a_task_scenario(driver: DriverProcess, session) -> None:
     from civil.sim_robot.tasks import sample_scenario
 
