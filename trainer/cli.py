@@ -4,7 +4,7 @@
                 [--epochs N] [--phase2-epochs N] [--seed S] [--init-weights FILE]
                 [--demos N [--play M]] [--causal-loss mse|standardised]
     civil-train DATA.hdf5 --phase2-from model.pt --out new.pt [--phase2-epochs N]
-                [--causal-loss mse|standardised]
+                [--causal-loss mse|standardised] [--phase2-select action|features]
 
 ``--phase2-from`` keeps a trained model's phase 1 (f_psi and the policy) and trains its
 causal encoders anew, with the recipe of the checkpoint but for the phase-2 options given.
@@ -26,6 +26,7 @@ from civil.trainer.config import (
     ACTION_SPACES,
     CAUSAL_LOSSES,
     METHODS,
+    PHASE2_SELECTIONS,
     PRESETS,
     TrainConfig,
     preset,
@@ -36,6 +37,7 @@ PHASE2_OPTIONS = (
     "phase2_epochs",
     "causal_loss",
     "phase2_policy_weight",
+    "phase2_select",
     "batch",
     "threads",
     "no_bf16",
@@ -130,6 +132,13 @@ def build_parser() -> argparse.ArgumentParser:
         "images say where to go (default 1: every window alike)",
     )
     p.add_argument(
+        "--phase2-select",
+        choices=PHASE2_SELECTIONS,
+        help="how phase 2 chooses its epoch: the validation action MSE through the causal "
+        "encoders (action, the preset's), or L_causal + L_explicit on the validation "
+        "demonstrations' frames (features)",
+    )
+    p.add_argument(
         "--phase2-from",
         type=Path,
         help="a trained civil/implicit checkpoint: keep its phase 1, train the causal encoders anew",
@@ -196,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["precise_norm"] = args.precise_norm
         if args.pooled is not None:
             overrides["pooled"] = args.pooled
+        if args.phase2_select is not None:
+            overrides["phase2_select"] = args.phase2_select
         phase1_from = None
         if args.phase2_from is not None:
             phase1_from = load_checkpoint(args.phase2_from)
@@ -230,9 +241,15 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.method} ({args.preset}) on {args.data.name}",
             )
             h = result.history
+            last = h["phase"][-1]  # the last phase's best epoch is the one kept
             kept = min(
-                (i for i, v in enumerate(h["val_policy"]) if math.isfinite(v)),
-                key=lambda i: h["val_policy"][i],
+                (
+                    i
+                    for i, v in enumerate(h["val_select"])
+                    if h["phase"][i] == last and math.isfinite(v)
+                ),
+                key=lambda i: h["val_select"][i],
+                default=len(h["phase"]) - 1,
             )
             print(
                 f"{args.out}: {config.method}/{config.preset}, {result.seconds:.0f} s, kept epoch"
@@ -272,6 +289,7 @@ def _phase2_config(args: argparse.Namespace, trained: TrainConfig) -> TrainConfi
         ("phase2_epochs", args.phase2_epochs),
         ("causal_loss", args.causal_loss),
         ("phase2_policy_weight", args.phase2_policy_weight),
+        ("phase2_select", args.phase2_select),
         ("batch_windows", args.batch),
     ):
         if value is not None:

@@ -15,6 +15,7 @@ ENCODERS = ("small_cnn", "resnet18")
 PRESETS = ("fast", "paper")
 ACTION_SPACES = ("joint", "cartesian")
 CAUSAL_LOSSES = ("mse", "standardised")
+PHASE2_SELECTIONS = ("action", "features")
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -203,6 +204,13 @@ class TrainConfig:
     # test split did not follow (pick 42 + 18, light 3 of 50, against 38 + 19 and 9 with
     # the paper's phase 2; RESULTS.md): an option, off in both presets.
     phase2_policy_weight: float = 0.0
+    # How phase 2 chooses its epoch. "action": the validation action MSE through the causal
+    # encoders, as phase 1 chooses. "features": what phase 2 trains (L_causal + L_explicit)
+    # on the validation demonstrations' frames. The action MSE of 4 validation demos
+    # swings by 2x between epochs; by it, pick's seed 0 kept phase 2's third epoch, whose
+    # causal encoders missed the block by 16.5 mm (median, training frames) against 8.5-8.7
+    # on the seeds that kept a later one (RESULTS.md, seventeenth round).
+    phase2_select: str = "action"
     # Weight in L_policy of each demonstration's first window (the others weigh 1), for
     # every method alike. At the first step the robot stands in its home pose in every
     # demonstration, so only the images say where to go; from the second step on the
@@ -242,6 +250,10 @@ class TrainConfig:
         if self.causal_loss not in CAUSAL_LOSSES:
             raise ValueError(
                 f"TrainConfig.causal_loss must be one of {CAUSAL_LOSSES}, got {self.causal_loss!r}"
+            )
+        if self.phase2_select not in PHASE2_SELECTIONS:
+            raise ValueError(
+                f"TrainConfig.phase2_select must be one of {PHASE2_SELECTIONS}, got {self.phase2_select!r}"
             )
         if self.demos < 0 or self.play < -1:
             raise ValueError(

@@ -14,7 +14,8 @@ f_psi's. ``train(..., phase1_from=checkpoint)`` runs phase 2 alone on a trained 
 The checkpoint kept is the one with the lowest validation objective: the action MSE on the
 validation episodes weighted as L_policy weighs it (a demonstration's first window by
 ``first_window_weight``; at 1, the plain action MSE), in phase 2 measured through the
-causal encoders (what the robot will run).
+causal encoders (what the robot will run), or with ``phase2_select="features"`` phase 2's
+own losses on the validation episodes' frames.
 
 Runs alone or under ``torchrun`` (DistributedDataParallel: gloo on CPUs, nccl on GPUs).
 """
@@ -74,7 +75,10 @@ class History:
     train_policy_first: list[float] = field(default_factory=list)  # demos' first windows
     val_action_mse: list[float] = field(default_factory=list)
     val_policy_first: list[float] = field(default_factory=list)  # validation demos' first windows
-    val_policy: list[float] = field(default_factory=list)  # weighted as L_policy: chooses the epoch
+    val_policy: list[float] = field(default_factory=list)  # weighted as L_policy
+    # Phase 2: L_causal + L_explicit on the validation episodes' frames (NaN in phase 1).
+    val_causal: list[float] = field(default_factory=list)
+    val_select: list[float] = field(default_factory=list)  # what the phase chose its epoch by
     seconds: list[float] = field(default_factory=list)
 
     def add(self, **row: float) -> None:
@@ -374,6 +378,33 @@ def validate(
     )
 
 
+@torch.no_grad()
+def phase2_loss(
+    model: CivilModel,
+    frames: Frames,
+    idx: np.ndarray,
+    marker_loss: bool,
+    scale: tuple[torch.Tensor, ...] | None,
+    bf16: bool,
+) -> float:
+    """L_causal + L_explicit (as phase 2 trains them, without augmentation) on frames ``idx``:
+    the causal encoders on the unmasked images against f_psi on the masked ones."""
+    assert model.causal is not None
+    model.eval()
+    total = 0.0
+    for part in np.array_split(idx, max(1, -(-len(idx) // 256))):
+        s_raw, e_raw = _images(frames, part, use_mask=False)
+        s_msk, e_msk = _images(frames, part, use_mask=True)
+        with _autocast(bf16):
+            target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
+            got = model.causal(s_raw, e_raw)
+        loss = causal_loss(got, target, scale)
+        if marker_loss:
+            loss = loss + explicit_loss(model, got[0], frames.markers[torch.from_numpy(part)])
+        total += float(loss) * len(part)
+    return total / len(idx)
+
+
 NORM_FRAMES = 1024  # frames a precise-BatchNorm pass reads (a fixed sample of the pool)
 
 
@@ -523,22 +554,27 @@ class _Run:
         epoch: int,
         val: Validation,
         shown: dict[str, float],
+        val_causal: float = float("nan"),
+        select: float | None = None,
         **losses: float,
     ) -> tuple[float, dict]:
-        """Record an epoch, report it, and return the best (validation objective,
-        state_dict) so far."""
+        """Record an epoch, report it, and return the best (score, state_dict) so far: the
+        score is ``select`` where given, else the validation objective."""
         first = 0 if phase == 1 else self.config.epochs
+        score = val.objective if select is None else select
         self.history.add(
             epoch=first + epoch,
             phase=phase,
             val_action_mse=val.action_mse,
             val_policy_first=val.first_mse,
             val_policy=val.objective,
+            val_causal=val_causal,
+            val_select=score,
             seconds=time.perf_counter() - self.t0,
             **losses,
         )
-        if val.objective < best[0]:
-            best = (val.objective, copy.deepcopy(model.state_dict()))
+        if score < best[0]:
+            best = (score, copy.deepcopy(model.state_dict()))
         if self.progress:
             total = self.config.epochs if phase == 1 else self.config.phase2_epochs
             self.progress(f"phase {phase}", epoch, total, {**shown, "val": val.action_mse})
@@ -682,6 +718,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
     sched = _schedule(opt, run.config)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
     norm_frames = run.norm_sample(pool)
+    val_frames = episode_frames(run.frames.episodes, run.val_eps)
     for epoch in range(run.config.phase2_epochs):
         model.train()
         model.encoders.eval()
@@ -734,6 +771,20 @@ def _phase2(model: CivilModel, run: _Run) -> None:
         sched.step()
         sums = sums / max(1, len(batches))
         val = run.validation(model, model.causal, False, float(sums[0]), norm_frames)
+        val_causal = (
+            _mean_across_ranks(
+                phase2_loss(
+                    model,
+                    run.frames,
+                    val_frames,
+                    run.config.switches.marker_loss,
+                    scale,
+                    run.config.bf16,
+                )
+            )
+            if len(val_frames)
+            else float(sums[0] + sums[1])  # no validation episodes: the training loss
+        )
         best = run.end_epoch(
             model,
             best,
@@ -741,6 +792,8 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             epoch,
             val,
             {"causal": sums[0], "explicit": sums[1], "match": sums[2]},
+            val_causal=val_causal,
+            select=val_causal if run.config.phase2_select == "features" else None,
             train_policy=float("nan"),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=_mean_across_ranks(float(sums[0])),

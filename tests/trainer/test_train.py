@@ -337,6 +337,32 @@ def test_the_kept_epoch_is_the_one_with_the_best_weighted_validation(
     assert again.action_mse == pytest.approx(h["val_action_mse"][kept], rel=1e-5)
 
 
+@pytest.mark.parametrize("select", ["action", "features"])
+def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path, select: str) -> None:
+    from civil.trainer.data import episode_frames
+    from civil.trainer.train import phase2_loss, validate
+
+    cfg = replace(tiny("civil", epochs=2, phase2=3), phase2_select=select, val_fraction=0.34)
+    cfg = replace(cfg, bf16=False)
+    result = train(tiny_pick_dataset, cfg)
+    h = {k: np.asarray(v) for k, v in result.history.items()}
+    p1, p2 = h["phase"] == 1, h["phase"] == 2
+    assert p2.sum() == 3
+    assert np.isnan(h["val_causal"][p1]).all() and np.isfinite(h["val_causal"][p2]).all()
+    assert np.array_equal(h["val_select"][p1], h["val_policy"][p1])
+    chosen_by = h["val_causal"] if select == "features" else h["val_policy"]
+    assert np.array_equal(h["val_select"][p2], chosen_by[p2])
+    # The model kept is the phase-2 epoch with the lowest score, by both measures again.
+    kept = int(np.flatnonzero(p2)[np.argmin(h["val_select"][p2])])
+    frames = load_frames(tiny_pick_dataset)
+    m = result.model
+    val_frames = episode_frames(frames.episodes, result.val_episodes)
+    again = phase2_loss(m, frames, val_frames, True, None, False)
+    assert again == pytest.approx(h["val_causal"][kept], rel=1e-5)
+    policy = validate(m, frames, result.val_episodes, m.causal, False, False)
+    assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
+
+
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
     assert preset("fast", "civil").detach_explicit
     assert not preset("paper", "civil").detach_explicit
@@ -518,6 +544,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
         "standardised",
         "--phase2-policy-weight",
         "0.5",
+        "--phase2-select",
+        "features",
         "--phase2-epochs",
         "2",
         "--out",
@@ -527,7 +555,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     assert r.returncode == 0, r.stderr[-2000:]
     a, b = load_checkpoint(first), load_checkpoint(again)
     assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 2
-    assert b.config.phase2_policy_weight == 0.5
+    assert b.config.phase2_policy_weight == 0.5 and b.config.phase2_select == "features"
+    assert a.config.phase2_select == "action"
     assert a.config.model.pooled is False and b.config.model.pooled is False
     match = b.history["train_policy_match"]
     assert np.isnan(match[:2]).all() and np.isfinite(match[2:]).all() and min(match[2:]) > 0
@@ -609,6 +638,8 @@ def test_the_phase2_options_refuse_bad_values() -> None:
         preset("fast", "civil", phase2_policy_weight=-1.0)
     with pytest.raises(ValueError, match="causal_loss must be one of"):
         preset("fast", "civil", causal_loss="l1")
+    with pytest.raises(ValueError, match="phase2_select must be one of"):
+        preset("fast", "civil", phase2_select="last")
     assert (
         preset("fast", "civil").phase2_policy_weight
         == preset("paper", "civil").phase2_policy_weight
