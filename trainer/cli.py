@@ -126,6 +126,12 @@ def build_parser() -> argparse.ArgumentParser:
         "of its last feature map (default: the preset's, yes)",
     )
     p.add_argument(
+        "--explicit-from-keypoints",
+        action=argparse.BooleanOptionalAction,
+        help="with --pooled, whether the explicit features come from the keypoints alone, "
+        "in a head of their own (default: the preset's, yes; no: one head for both kinds)",
+    )
+    p.add_argument(
         "--first-window-weight",
         type=float,
         help="weight in L_policy of each demonstration's first window, where only the "
@@ -205,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["precise_norm"] = args.precise_norm
         if args.pooled is not None:
             overrides["pooled"] = args.pooled
+        if args.explicit_from_keypoints is not None:
+            overrides["explicit_from_keypoints"] = args.explicit_from_keypoints
         if args.phase2_select is not None:
             overrides["phase2_select"] = args.phase2_select
         phase1_from = None

@@ -175,6 +175,7 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             "4",
             "--chunk",
             "2",
+            "--no-explicit-from-keypoints",
             "--no-progress",
         ],
         capture_output=True,
@@ -184,6 +185,8 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
     ck = load_checkpoint(out)
     assert (ck.config.demos, ck.config.play, ck.config.chunk) == (4, 4, 2)
+    assert ck.config.model.explicit_from_keypoints is False  # the one head for both kinds
+    assert preset("fast", "explicit").model.explicit_from_keypoints is True
     assert sorted(ck.meta["train_episodes"] + ck.meta["val_episodes"]) == [0, 1, 2, 3]
     assert ck.meta["play_episodes"] == 2  # the file holds 2
     bad = subprocess.run(
