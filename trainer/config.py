@@ -209,7 +209,9 @@ class TrainConfig:
     # on the validation demonstrations' frames. The action MSE of 4 validation demos
     # swings by 2x between epochs; by it, pick's seed 0 kept phase 2's third epoch, whose
     # causal encoders missed the block by 16.5 mm (median, training frames) against 8.5-8.7
-    # on the seeds that kept a later one (RESULTS.md, seventeenth round).
+    # on the seeds that kept a later one. With "features" the three seeds kept (nearly) the
+    # last epoch, and their mean success on unseen regions stayed 0.70: seed 0 lost 0.08,
+    # seed 1 gained 0.11 (RESULTS.md, seventeenth round).
     phase2_select: str = "action"
     # Weight in L_policy of each demonstration's first window (the others weigh 1), for
     # every method alike. At the first step the robot stands in its home pose in every
