@@ -379,17 +379,10 @@ def validate(
 
 
 @torch.no_grad()
-def phase2_loss(
-    model: CivilModel,
-    frames: Frames,
-    idx: np.ndarray,
-    marker_loss: bool,
-    scale: tuple[torch.Tensor, ...] | None,
-    bf16: bool,
-) -> float:
-    """L_causal + L_explicit (as phase 2 trains them, without augmentation) on frames ``idx``:
-    the causal encoders on the unmasked images against f_psi on the masked ones."""
-    assert model.causal is not None
+def phase2_loss(phase2: Phase2, frames: Frames, idx: np.ndarray, bf16: bool) -> float:
+    """L_causal + L_explicit, as ``phase2`` trains them but without augmentation, on frames
+    ``idx``: the causal encoders on the unmasked images against f_psi on the masked ones."""
+    model = phase2.model
     model.eval()
     total = 0.0
     for part in np.array_split(idx, max(1, -(-len(idx) // 256))):
@@ -397,11 +390,10 @@ def phase2_loss(
         s_msk, e_msk = _images(frames, part, use_mask=True)
         with _autocast(bf16):
             target = tuple(t.float() for t in model.encoders(s_msk, e_msk))
-            got = model.causal(s_raw, e_raw)
-        loss = causal_loss(got, target, scale)
-        if marker_loss:
-            loss = loss + explicit_loss(model, got[0], frames.markers[torch.from_numpy(part)])
-        total += float(loss) * len(part)
+            l_causal, l_explicit, _ = phase2(
+                s_raw, e_raw, target, frames.markers[torch.from_numpy(part)]
+            )
+        total += float(l_causal + l_explicit) * len(part)
     return total / len(idx)
 
 
@@ -711,7 +703,8 @@ def _phase2(model: CivilModel, run: _Run) -> None:
         if run.config.causal_loss == "standardised"
         else None
     )
-    phase2 = _wrap(Phase2(model, run.config.switches.marker_loss, scale))
+    losses = Phase2(model, run.config.switches.marker_loss, scale)
+    phase2 = _wrap(losses)
     opt = torch.optim.AdamW(
         model.causal.parameters(), lr=run.config.lr, weight_decay=run.config.weight_decay
     )
@@ -772,16 +765,7 @@ def _phase2(model: CivilModel, run: _Run) -> None:
         sums = sums / max(1, len(batches))
         val = run.validation(model, model.causal, False, float(sums[0]), norm_frames)
         val_causal = (
-            _mean_across_ranks(
-                phase2_loss(
-                    model,
-                    run.frames,
-                    val_frames,
-                    run.config.switches.marker_loss,
-                    scale,
-                    run.config.bf16,
-                )
-            )
+            _mean_across_ranks(phase2_loss(losses, run.frames, val_frames, run.config.bf16))
             if len(val_frames)
             else float(sums[0] + sums[1])  # no validation episodes: the training loss
         )

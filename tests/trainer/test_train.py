@@ -343,7 +343,7 @@ def test_the_kept_epoch_is_the_one_with_the_best_weighted_validation(
 @pytest.mark.parametrize("select", ["action", "features"])
 def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path, select: str) -> None:
     from civil.trainer.data import episode_frames
-    from civil.trainer.train import phase2_loss, validate
+    from civil.trainer.train import Phase2, phase2_loss, validate
 
     cfg = replace(tiny("civil", epochs=2, phase2=3), phase2_select=select, val_fraction=0.34)
     cfg = replace(cfg, bf16=False)
@@ -360,7 +360,7 @@ def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path, s
     frames = load_frames(tiny_pick_dataset)
     m = result.model
     val_frames = episode_frames(frames.episodes, result.val_episodes)
-    again = phase2_loss(m, frames, val_frames, True, None, False)
+    again = phase2_loss(Phase2(m, marker_loss=True), frames, val_frames, False)
     assert again == pytest.approx(h["val_causal"][kept], rel=1e-5)
     policy = validate(m, frames, result.val_episodes, m.causal, False, False)
     assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
