@@ -47,7 +47,7 @@ from civil.sim_robot.dataset import (
     DatasetWriter,
     Episode,
 )
-from civil.sim_robot.env import SimEnv
+from civil.sim_robot.env import Observation, SimEnv
 from civil.sim_robot.expert import JOINT_SPEED_CAP, ScriptedExpert
 from civil.sim_robot.tasks import (
     SPLITS,
@@ -199,17 +199,26 @@ def run_episode(
     max_steps: int,
     record_actions: bool,
     noise: ActionNoise | None = None,
+    controller: Callable[[Observation], np.ndarray] | None = None,
 ) -> tuple[Episode, bool]:
     """Run the expert on one scenario; return the recorded episode and whether it succeeded.
-    With ``noise`` the executed actions are perturbed; the recorded ones are the expert's."""
+    With ``noise`` the executed actions are perturbed; the recorded ones are the expert's.
+
+    ``controller`` drives the robot in the expert's place: called with each observation,
+    it returns the action u (7 joint velocities, the gripper command) that is executed and,
+    with ``record_actions``, recorded. Frames are annotated alike whoever drives, so a
+    policy's own rollouts become play data with markers and masks (bench/onpolicy_play.py).
+    """
     obs = env.reset(scenario)
     relevant = annotator.relevant(env, scenario)
-    expert = ScriptedExpert(env.world, scenario, env.control_hz)
+    expert = ScriptedExpert(env.world, scenario, env.control_hz) if controller is None else None
+    if noise is not None and expert is None:
+        raise ValueError("action noise fades near the expert's waypoints; a controller has none")
     rows: dict[str, list[np.ndarray]] = {k: [] for k in Episode.OBS_KEYS}
     actions: list[np.ndarray] = []
     success = False
     for _ in range(max_steps):
-        u = expert.act()
+        u = expert.act() if expert is not None else np.asarray(controller(obs), np.float32)
         rows["state"].append(obs.state)
         rows["static_image"].append(obs.static)
         rows["ego_image"].append(obs.ego)

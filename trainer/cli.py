@@ -42,6 +42,7 @@ PHASE2_OPTIONS = (
     "threads",
     "no_bf16",
     "seed",
+    "play",
 )
 
 
@@ -75,7 +76,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="train on the first N demonstrations of the file and up to as many play episodes (0: all)",
     )
     p.add_argument(
-        "--play", type=int, help="play episodes to use with --demos (default: up to as many)"
+        "--play",
+        type=int,
+        help="play episodes to use with --demos (default: up to as many), or in phase 2"
+        " with --phase2-from (default: the checkpoint's number)",
     )
     p.add_argument(
         "--init-weights", type=Path, help="a torchvision ResNet-18 state_dict file (paper preset)"
@@ -177,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.demos:
             overrides["demos"] = args.demos
             overrides["play"] = args.demos if args.play is None else args.play
-        elif args.play is not None:
-            raise ValueError("--play goes with --demos")
+        elif args.play is not None and args.phase2_from is None:
+            raise ValueError("--play goes with --demos or --phase2-from")
         if args.batch is not None:
             overrides["batch_windows"] = args.batch
         if args.chunk is not None:
@@ -299,6 +303,7 @@ def _phase2_config(args: argparse.Namespace, trained: TrainConfig) -> TrainConfi
         ("phase2_policy_weight", args.phase2_policy_weight),
         ("phase2_select", args.phase2_select),
         ("batch_windows", args.batch),
+        ("play", args.play),
     ):
         if value is not None:
             changes[key] = value

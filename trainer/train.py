@@ -486,6 +486,10 @@ def train(
         "play_episodes": len(frames.play),
         "world_size": world,
     }
+    if phase1_from is not None:  # phase 2 may have seen more play than phase 1 did
+        out_meta["phase1"] = {
+            k: phase1_from.meta.get(k) for k in ("dataset", "play_episodes", "world_size")
+        }
     return TrainResult(
         model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
     )

@@ -81,3 +81,8 @@ def tiny_light_dataset(tmp_path_factory) -> Path:
         packaged_grounder(),
     )
     return out
+
+
+@pytest.fixture(scope="module")
+def onpolicy_play() -> ModuleType:
+    return load_bench("onpolicy_play")

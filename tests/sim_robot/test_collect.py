@@ -76,3 +76,52 @@ def test_collected_demonstrations_record_the_noise(tiny_pick_dataset: Path) -> N
         assert demos and all(g.attrs["action_noise"] == ACTION_NOISE for g in demos)
         cap = FRANKA.dq_max * JOINT_SPEED_CAP
         assert all(np.all(np.abs(g["actions"][:, :7]) <= cap + 1e-6) for g in demos)
+
+
+def test_a_controller_drives_in_the_experts_place_and_its_frames_are_annotated() -> None:
+    from civil.sim_robot.annotate import marker_readings, visible
+    from civil.sim_robot.collect import Annotator, run_episode
+    from civil.sim_robot.env import SimEnv
+    from civil.sim_robot.tasks import sample_scenario
+    from civil.sim_robot.world import static_camera_pose
+
+    scenario = sample_scenario("pick", "test", 3)
+    u = np.array([0.2, -0.1, 0.0, 0.1, 0.0, 0.15, 0.0, 0.0], np.float32)
+    seen: list[np.ndarray] = []
+
+    def controller(obs) -> np.ndarray:
+        seen.append(obs.state)
+        return u
+
+    env = SimEnv(render=True)
+    try:
+        annotator = Annotator(lambda prompts, sc: ("red block",))
+        episode, ok = run_episode(
+            env, scenario, annotator, ("red block",), 5, record_actions=True, controller=controller
+        )
+        block = env.world.objects["red block"]
+        pose = env.world.object_pose("red block")
+        truth = marker_readings(
+            [pose], visible(env.observe().static_seg, [block]), static_camera_pose()
+        )
+        with pytest.raises(ValueError, match="controller"):
+            run_episode(
+                env,
+                scenario,
+                annotator,
+                ("red block",),
+                2,
+                record_actions=False,
+                noise=ActionNoise(0.1, seed=0),
+                controller=controller,
+            )
+    finally:
+        env.close()
+    assert not ok and len(episode) == 5
+    np.testing.assert_array_equal(episode.actions, np.tile(u, (5, 1)))  # what was executed
+    np.testing.assert_array_equal(episode.state, np.stack(seen))  # what it was shown
+    moved = episode.state[-1, :7] - episode.state[0, :7]
+    assert np.all(np.sign(moved[[0, 1, 3, 5]]) == np.sign(u[[0, 1, 3, 5]]))
+    # The untouched block's marker reading is the simulator's, on every frame.
+    np.testing.assert_allclose(episode.markers[-1], truth, atol=1e-4)
+    assert episode.static_mask.any() and episode.static_mask.mean() < 0.2
