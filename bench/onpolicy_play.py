@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from civil.runtime.controller import Gripper
-from civil.runtime.policy import PolicyRunner
+from civil.runtime.policy import ModelOutputError, PolicyRunner
 from civil.sim_robot.collect import PLAY_SEED_OFFSET, Annotator, packaged_grounder, run_episode
 from civil.sim_robot.dataset import Dataset, DatasetError, DatasetWriter
 from civil.sim_robot.env import Observation, SimEnv
@@ -132,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
             successes += ok
             steps += len(episode)
         writer.consolidate()
+    except ModelOutputError as exc:  # the episodes written so far stay in the file
+        print(f"onpolicy_play: {args.model}: {exc}", file=sys.stderr)
+        return 2
     finally:
         env.close()
     print(
