@@ -1,6 +1,6 @@
 """How well a checkpoint's encoders locate the marked objects, per kind of frame.
 
-    python bench/feature_error.py MODEL.pt DATA.hdf5 [--json]
+    python bench/feature_error.py MODEL.pt DATA.hdf5 [--play N] [--json]
 
 For the training demonstrations, the validation demonstrations and the play episodes
 (objects placed from the test distribution, so mostly in regions the demonstrations never
@@ -11,10 +11,13 @@ runs), and L_causal, the normalised MSE between the two encoders' features. It a
 split, the R^2 of f_psi's explicit positions against the readings (x y z of each marker,
 camera frame): 1 is exact, 0 no better than the training mean.
 
-These are recorded frames only. The frames of a model's own rollouts can differ from them:
-a pick model whose explicit error was 16-24 mm here was 150 mm off in closed loop. For the
-error on those frames, run ``bench/distractor.py`` on the exported model (its
-``marker_error_mm_median``).
+These are recorded frames. The frames of a model's own rollouts can differ from them: a
+pick model whose explicit error was 16-24 mm here was 150 mm off in closed loop. For the
+error in closed loop, run ``bench/distractor.py`` on the exported model (its
+``marker_error_mm_median``). Play episodes that a model drove (``bench/onpolicy_play.py``)
+are reported apart, as ``rollouts``; ``--play N`` loads N play episodes instead of the
+number the checkpoint trained on (-1: all), so a model can be measured on rollouts it
+never saw.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from civil.sim_robot.dataset import Dataset
 from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.data import Frames, episode_frames, load_frames
 from civil.trainer.model import Encoders
@@ -71,20 +75,34 @@ def position_r2(explicit: torch.Tensor, markers: torch.Tensor, model) -> list[fl
     return out
 
 
+def driven_play(path: Path, n: int) -> list[bool]:
+    """Of the first ``n`` play episodes (load_frames' order), which a model drove."""
+    with Dataset(path) as ds:
+        return ["driven_by" in ds.group(name, play=True).attrs for name in ds.names(play=True)[:n]]
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", type=Path)
     p.add_argument("data", type=Path)
+    p.add_argument(
+        "--play",
+        type=int,
+        default=None,
+        help="play episodes to load (default: as many as the checkpoint trained on; -1: all)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     ck = load_checkpoint(args.checkpoint)
     model = ck.model.eval()
     cfg = ck.config
-    frames = load_frames(args.data, cfg.demos, cfg.play)
+    frames = load_frames(args.data, cfg.demos, cfg.play if args.play is None else args.play)
+    driven = driven_play(args.data, len(frames.play))
     splits = {
         "train demos": episode_frames(frames.episodes, ck.meta["train_episodes"]),
         "val demos": episode_frames(frames.episodes, ck.meta["val_episodes"]),
-        "play": episode_frames(frames.play),
+        "play": episode_frames(frames.play, [i for i, d in enumerate(driven) if not d]),
+        "rollouts": episode_frames(frames.play, [i for i, d in enumerate(driven) if d]),
     }
     rows = {}
     for name, idx in splits.items():

@@ -52,14 +52,27 @@ def test_rollouts_are_appended_as_annotated_play_to_a_copy(
         assert np.isfinite(ep.markers[0]).all() and ep.static_mask[0].any()
 
 
-def test_phase2_trains_on_the_rollouts_with_play(rollout_data: Path, tmp_path: Path) -> None:
+COMMON = ["--threads", "1", "--no-progress", "--batch", "4"]
+
+
+@pytest.fixture(scope="module")
+def trained_without_rollouts(rollout_data: Path, tmp_path_factory) -> Path:
+    """A civil checkpoint of the demonstrations and the expert's 2 play episodes only."""
+    from civil.trainer.cli import main
+
+    first = tmp_path_factory.mktemp("trained") / "civil.pt"
+    argv = [str(rollout_data), "--method", "civil", "--demos", "6", "--play", "2"]
+    assert main([*argv, "--epochs", "1", "--phase2-epochs", "1", *COMMON, "--out", str(first)]) == 0
+    return first
+
+
+def test_phase2_trains_on_the_rollouts_with_play(
+    rollout_data: Path, trained_without_rollouts: Path, tmp_path: Path
+) -> None:
     from civil.trainer.checkpoint import load_checkpoint
     from civil.trainer.cli import main
 
-    first = tmp_path / "civil.pt"
-    common = ["--threads", "1", "--no-progress", "--batch", "4"]
-    argv = [str(rollout_data), "--method", "civil", "--demos", "6", "--play", "2"]
-    assert main([*argv, "--epochs", "1", "--phase2-epochs", "1", *common, "--out", str(first)]) == 0
+    first, common = trained_without_rollouts, COMMON
     again = tmp_path / "civil-rollouts.pt"
     argv = [str(rollout_data), "--phase2-from", str(first), "--play", "4", "--phase2-epochs", "1"]
     assert main([*argv, *common, "--out", str(again)]) == 0
@@ -83,3 +96,21 @@ def test_an_existing_out_is_refused_and_left_alone(onpolicy_play, tiny_pick_data
     assert "exists; choose another --out" in capsys.readouterr().err
     with Dataset(tiny_pick_dataset) as ds:
         assert len(ds.names()) == 6
+
+
+def test_feature_error_reports_the_rollouts_apart(
+    feature_error, rollout_data: Path, trained_without_rollouts: Path, capsys
+) -> None:
+    import json
+
+    assert feature_error.driven_play(rollout_data, 4) == [False, False, True, True]
+    with Dataset(rollout_data) as ds:
+        lengths = [len(ds.episode(n, play=True)) for n in ds.names(play=True)]
+    argv = [str(trained_without_rollouts), str(rollout_data), "--json"]
+    assert feature_error.main(argv) == 0  # the checkpoint's 2 play episodes: the expert's
+    assert "rollouts" not in json.loads(capsys.readouterr().out)["splits"]
+    assert feature_error.main([*argv, "--play", "-1"]) == 0
+    splits = json.loads(capsys.readouterr().out)["splits"]
+    assert splits["play"]["frames"] == sum(lengths[:2])
+    assert splits["rollouts"]["frames"] == sum(lengths[2:])
+    assert np.isfinite(splits["rollouts"]["c_lambda_median_mm"])
