@@ -18,6 +18,11 @@ collection seed (its first demonstration's source index) unless ``--seed`` is gi
 Then train phase 2 anew on the larger pool, for example
 
     civil-train NEW.hdf5 --phase2-from civil.pt --play 80
+
+On pick (three seeds, 40 rollouts each) that shrank the causal encoders' worst errors on
+the policy's frames but did not raise success: there the phase-1 encoder phase 2 copies
+is itself 2-3 cm off (docs/RESULTS.md, eighteenth round). ``bench/feature_error.py``
+reports the rollout frames apart.
 """
 
 from __future__ import annotations
