@@ -9,8 +9,10 @@ What it answers: with perfect features, how often does the policy succeed? Whate
 encoders do, a CIVIL policy cannot do better than this, so it separates "the encoders do
 not localise the block" from "the policy cannot act on where the block is". Training uses
 the same windows, normalisation, losses and optimiser as ``civil-train``'s phase 1; the
-implicit and egocentric features are zero. Runs in-process (SimEnv), not through the
-runtime: it measures the learning problem, not the robot loop.
+implicit and egocentric features are zero, except on light and stack, where the first
+implicit feature is the true light (+1 on, -1 off): the one thing there the markers do not
+say. A marker out of view keeps its last reading. Runs in-process (SimEnv), not through
+the runtime: it measures the learning problem, not the robot loop.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from civil.sim_robot.annotate import marker_readings, visible
+from civil.sim_robot.dataset import Dataset
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
@@ -46,16 +49,33 @@ def positions_only(markers: torch.Tensor) -> torch.Tensor:
 
 
 def carried_forward(markers: torch.Tensor, spans: list[tuple[int, int]]) -> torch.Tensor:
-    """Where a marker was not seen (NaN), the last reading of its episode (zeros at first)."""
+    """Where a marker was not seen (NaN), its last reading in the episode (zeros at first)."""
     out = markers.clone()
     for start, length in spans:
         last = torch.zeros(out.shape[1])
         for i in range(start, start + length):
-            if torch.isnan(out[i]).any():
-                out[i] = last
-            else:
-                last = out[i]
+            out[i] = hold(out[i], last)
+            last = out[i]
     return out
+
+
+def hold(reading: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """Each marker's 6 numbers from ``reading``, or from ``last`` where it was not seen."""
+    out = reading.clone()
+    for i in range(out.shape[-1] // 6):
+        sl = slice(6 * i, 6 * i + 6)
+        if torch.isnan(out[..., sl]).any():
+            out[..., sl] = last[..., sl]
+    return out
+
+
+def light_of_demos(path: Path) -> list[float]:
+    """Per demonstration (load_frames' order), +1 where its light is on, -1 where off."""
+    with Dataset(path) as ds:
+        return [
+            1.0 if json.loads(ds.group(n).attrs["scenario"])["light_on"] else -1.0
+            for n in ds.names()
+        ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,8 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.manual_seed(args.seed)
     frames = load_frames(args.data)
-    if frames.meta.task != "pick":
-        p.error("the ceiling is measured on the pick task (one marked object)")
+    task = frames.meta.task
     cfg = preset(
         "fast",
         "civil",
@@ -89,11 +108,15 @@ def main(argv: list[str] | None = None) -> int:
     markers = positions_only(
         carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
     )
+    implicit = torch.zeros(len(frames.state), cfg.static_implicit_dim)
+    if task != "pick":
+        for (start, length), on in zip(frames.episodes, light_of_demos(args.data), strict=True):
+            implicit[start : start + length, 0] = on
 
     def loss(rows: np.ndarray) -> torch.Tensor:
         r = torch.from_numpy(rows)
         zeros = torch.zeros(*rows.shape, cfg.static_implicit_dim)
-        pred = model.policy_forward(frames.state[r], markers[r], zeros, zeros)
+        pred = model.policy_forward(frames.state[r], markers[r], implicit[r], zeros)
         last = torch.from_numpy(rows[:, -1])
         target = model.policy_target(frames.state[last], frames.actions[last])
         return F.mse_loss(pred, target)
@@ -123,24 +146,25 @@ def main(argv: list[str] | None = None) -> int:
         for split in ("train", "test"):
             ok = 0
             for seed in range(args.episodes):
-                scenario = sample_scenario("pick", split, seed)
+                scenario = sample_scenario(task, split, seed)
                 obs = env.reset(scenario)
-                block = env.world.objects[scenario.target]
+                marked = [env.world.objects[n] for n in scenario.marked]
                 window: deque = deque(maxlen=cfg.window)
-                closed = False
+                closed = bool(scenario.in_gripper)
                 explicit = torch.zeros(1, cfg.marker_dim)
+                light = torch.zeros(1, cfg.static_implicit_dim)
+                if task != "pick":
+                    light[0, 0] = 1.0 if scenario.light_on else -1.0
                 for _ in range(200):
                     b = marker_readings(
-                        [env.world.object_pose(scenario.target)],
-                        visible(obs.static_seg, [block]),
+                        [env.world.object_pose(n) for n in scenario.marked],
+                        visible(obs.static_seg, marked),
                         camera,
                     )
-                    if not np.isnan(b).any():
-                        explicit = positions_only(
-                            (torch.from_numpy(b)[None] - model.marker_mean) / model.marker_std
-                        )
+                    reading = (torch.from_numpy(b)[None] - model.marker_mean) / model.marker_std
+                    explicit = positions_only(hold(reading, explicit))
                     zeros = torch.zeros(1, cfg.static_implicit_dim)
-                    step = (torch.from_numpy(obs.state)[None], explicit, zeros, zeros)
+                    step = (torch.from_numpy(obs.state)[None], explicit, light, zeros)
                     window.extend([step] * (cfg.window if not window else 1))
                     cols = [torch.stack([w[i] for w in window], 1) for i in range(4)]
                     with torch.no_grad():
@@ -156,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         env.close()
     out = {
         "data": str(args.data),
+        "task": task,
         "epochs": args.epochs,
         "history": args.history,
         "grasp_point": cfg.grasp_point,

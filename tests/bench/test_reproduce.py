@@ -114,6 +114,25 @@ def test_ceiling_probe_sees_positions_carried_over_unseen_frames(ceiling) -> Non
     assert ceiling.positions_only(carried)[2].tolist() == [7, 8, 9, 0, 0, 0]
 
 
+def test_ceiling_holds_each_marker_apart(ceiling) -> None:
+    import torch
+
+    nan = float("nan")
+    last = torch.arange(12, dtype=torch.float32)
+    reading = torch.tensor([*[nan] * 6, *range(20, 26)], dtype=torch.float32)
+    held = ceiling.hold(reading, last)  # the first marker out of view, the second seen
+    assert held.tolist() == [0, 1, 2, 3, 4, 5, 20, 21, 22, 23, 24, 25]
+
+
+def test_ceiling_reads_each_demonstrations_light(ceiling, tiny_light_dataset: Path) -> None:
+    from civil.sim_robot.dataset import Dataset
+
+    lights = ceiling.light_of_demos(tiny_light_dataset)
+    with Dataset(tiny_light_dataset) as ds:
+        truth = [json.loads(ds.group(n).attrs["scenario"])["light_on"] for n in ds.names()]
+    assert lights == [1.0 if on else -1.0 for on in truth] and len(lights) == 4
+
+
 def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"
     assert reproduce.check_recipe(out, {"epochs": 150}) is None  # recorded
