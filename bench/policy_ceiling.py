@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, float] = {}
     try:
         for split in ("train", "test"):
-            ok = 0
+            outcomes: list[tuple[bool, bool]] = []  # (seen, success) per scenario
             for seed in range(args.episodes):
                 scenario = sample_scenario(task, split, seed)
                 obs = env.reset(scenario)
@@ -174,8 +174,14 @@ def main(argv: list[str] | None = None) -> int:
                     obs = env.observe()
                     if env.success() or env.failed:
                         break
-                ok += env.success()
-            results[f"{split}_success_rate"] = ok / args.episodes
+                outcomes.append((scenario.seen, bool(env.success())))
+            results[f"{split}_success_rate"] = sum(ok for _, ok in outcomes) / args.episodes
+            for name, seen in (("seen", True), ("unseen", False)):
+                part = [ok for s, ok in outcomes if s == seen]
+                results[f"{split}_{name}_success_rate"] = (
+                    sum(part) / len(part) if part else float("nan")
+                )
+                results[f"{split}_{name}_episodes"] = len(part)
     finally:
         env.close()
     out = {
