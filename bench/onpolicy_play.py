@@ -64,20 +64,18 @@ class PolicyDriver:
         return np.append(a[:7], float(self.gripper.update(float(a[7]))))
 
 
-def collection_seed(path: Path) -> int:
-    with Dataset(path) as ds:
-        names = ds.names(play=False)
-        if not names:
-            raise DatasetError(f"{path}: no demonstrations")
-        return int(ds.group(names[0]).attrs.get("source_index", 0))
+def collection_seed(ds: Dataset) -> int:
+    names = ds.names(play=False)
+    if not names:
+        raise DatasetError(f"{ds.path}: no demonstrations")
+    return int(ds.group(names[0]).attrs.get("source_index", 0))
 
 
-def robot_in_mask(path: Path) -> bool:
+def robot_in_mask(ds: Dataset) -> bool:
     """Whether the dataset's masks keep the robot (as its play episodes were recorded)."""
-    with Dataset(path) as ds:
-        for play in (True, False):
-            for name in ds.names(play):
-                return bool(ds.group(name, play).attrs.get("robot_in_mask", False))
+    for play in (True, False):
+        for name in ds.names(play):
+            return bool(ds.group(name, play).attrs.get("robot_in_mask", False))
     return False
 
 
@@ -96,12 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"{args.out} exists; choose another --out")
     try:
         runner = PolicyRunner(args.model)
-        with Dataset(args.data) as ds:
+        with Dataset(args.data) as ds:  # what the copy must match, read once
             meta = ds.meta
+            seed = collection_seed(ds) if args.seed is None else args.seed
+            keep_robot = robot_in_mask(ds)
         if runner.meta.task != meta.task:
             p.error(f"{args.model}: a {runner.meta.task} model; {args.data} holds {meta.task}")
-        seed = collection_seed(args.data) if args.seed is None else args.seed
-        keep_robot = robot_in_mask(args.data)
     except (DatasetError, ValueError, OSError) as exc:
         print(f"onpolicy_play: {exc}", file=sys.stderr)
         return 2
