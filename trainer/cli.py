@@ -142,6 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
         "images say where to go (default 1: every window alike)",
     )
     p.add_argument(
+        "--phase1-play-frames",
+        type=int,
+        help="play frames added to each phase-1 batch for L_explicit alone, so that f_psi "
+        "learns the markers beyond the demonstrations' states (default 0: demonstrations only)",
+    )
+    p.add_argument(
         "--phase2-select",
         choices=PHASE2_SELECTIONS,
         help="how phase 2 chooses its epoch: the validation action MSE through the causal "
@@ -219,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["explicit_from_keypoints"] = args.explicit_from_keypoints
         if args.phase2_select is not None:
             overrides["phase2_select"] = args.phase2_select
+        if args.phase1_play_frames is not None:
+            overrides["phase1_play_frames"] = args.phase1_play_frames
         phase1_from = None
         if args.phase2_from is not None:
             phase1_from = load_checkpoint(args.phase2_from)

@@ -220,6 +220,12 @@ class TrainConfig:
     # images. On light, at weight 1, the first step stayed at chance after 150 epochs
     # (RESULTS.md, tenth round).
     first_window_weight: float = 1.0
+    # Play frames added to each phase-1 batch for L_explicit alone (0: phase 1 trains on
+    # demonstrations only, as the paper's). Play is recorded over the test distribution's
+    # whole table; with f_psi supervised on demonstration frames only, it was 21-27 mm off
+    # on the policy's own rollout frames against 6.5-12 mm on the demonstrations, and the
+    # causal encoders learn to copy it there (RESULTS.md, eighteenth round).
+    phase1_play_frames: int = 0
     # Before each validation, recompute every BatchNorm's running statistics over the
     # training frames with the epoch's weights ("precise BatchNorm"), so that the epoch is
     # validated, kept and exported with the statistics of its own weights, not with
@@ -256,6 +262,10 @@ class TrainConfig:
         if self.phase2_select not in PHASE2_SELECTIONS:
             raise ValueError(
                 f"TrainConfig.phase2_select must be one of {PHASE2_SELECTIONS}, got {self.phase2_select!r}"
+            )
+        if self.phase1_play_frames < 0:
+            raise ValueError(
+                f"TrainConfig.phase1_play_frames must be >= 0, got {self.phase1_play_frames}"
             )
         if self.demos < 0 or self.play < -1:
             raise ValueError(

@@ -148,6 +148,9 @@ def first_weighted(per_window: torch.Tensor, is_first: torch.Tensor, weight: flo
 class Phase1(nn.Module):
     """Encoders + policy; ``forward`` returns (L_policy, L_explicit, first-window MSE).
 
+    The images are those of ``batch.frames``, then those of ``extra`` (frames for
+    L_explicit alone: play, which has no actions); L_explicit is over both.
+
     L_policy weighs each window's squared error by ``first_weight`` where the window is a
     demonstration's first (``is_first``, per frame of the dataset) and by 1 elsewhere, over
     the sum of the weights. The third output is the unweighted MSE of the batch's first
@@ -170,10 +173,16 @@ class Phase1(nn.Module):
         self.first_weight = first_weight
 
     def forward(
-        self, static: torch.Tensor, ego: torch.Tensor, batch: Batch, frames: Frames
+        self,
+        static: torch.Tensor,
+        ego: torch.Tensor,
+        batch: Batch,
+        frames: Frames,
+        extra: np.ndarray | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         m = self.model
-        explicit, implicit, ego_f = m.encoders(static, ego)  # (F_b, *)
+        explicit_all, implicit, ego_f = m.encoders(static, ego)  # (F_b + extra, *)
+        explicit = explicit_all[: len(batch.frames)]
         w = torch.from_numpy(batch.windows)
         state = frames.state[torch.from_numpy(batch.frames)][w]  # (B, T, 8)
         to_policy = explicit.detach() if self.detach_explicit else explicit
@@ -191,8 +200,17 @@ class Phase1(nn.Module):
             if first.any()
             else per_window.new_tensor(float("nan"))
         )
-        l_explicit = explicit_loss(m, explicit, frames.markers[torch.from_numpy(batch.frames)])
+        seen = batch.frames if extra is None else np.concatenate([batch.frames, extra])
+        l_explicit = explicit_loss(m, explicit_all, frames.markers[torch.from_numpy(seen)])
         return l_policy, l_explicit if self.marker_loss else l_explicit.detach() * 0, l_first
+
+
+def marked_play_frames(frames: Frames) -> np.ndarray:
+    """The play frames on which every marker was seen: where L_explicit has a target."""
+    idx = episode_frames(frames.play)
+    if not len(idx):
+        return idx
+    return idx[~torch.isnan(frames.markers[torch.from_numpy(idx)]).any(dim=1).numpy()]
 
 
 def explicit_loss(m: CivilModel, explicit: torch.Tensor, markers: torch.Tensor) -> torch.Tensor:
@@ -634,7 +652,12 @@ def _phase1(model: CivilModel, run: _Run) -> None:
     opt = torch.optim.AdamW(params, lr=run.config.lr, weight_decay=run.config.weight_decay)
     sched = _schedule(opt, run.config)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
-    norm_frames = run.norm_sample(episode_frames(run.frames.episodes, run.train_eps))
+    play = marked_play_frames(run.frames) if sw.marker_loss else np.zeros(0, np.int64)
+    n_play = min(run.config.phase1_play_frames, len(play))
+    trained_on = episode_frames(run.frames.episodes, run.train_eps)
+    if n_play:  # precise BatchNorm reads what the encoders train on: play too
+        trained_on = np.concatenate([trained_on, play])
+    norm_frames = run.norm_sample(trained_on)
     for epoch in range(run.config.epochs):
         model.train()
         batches = _shard(
@@ -651,10 +674,12 @@ def _phase1(model: CivilModel, run: _Run) -> None:
         )
         sums, firsts = np.zeros(2), []
         for batch in batches:
-            s, e = _images(run.frames, batch.frames, sw.masked_phase1)
+            extra = np.sort(run.rng.choice(play, n_play, replace=False)) if n_play else None
+            shown = batch.frames if extra is None else np.concatenate([batch.frames, extra])
+            s, e = _images(run.frames, shown, sw.masked_phase1)
             s, e = shift(s, run.config.shift_px, run.rng), shift(e, run.config.shift_px, run.rng)
             with _autocast(run.config.bf16):
-                l_policy, l_explicit, l_first = phase1(s, e, batch, run.frames)
+                l_policy, l_explicit, l_first = phase1(s, e, batch, run.frames, extra)
             loss = l_policy + l_explicit
             if not torch.isfinite(loss):
                 raise TrainingError(

@@ -176,6 +176,8 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             "--chunk",
             "2",
             "--no-explicit-from-keypoints",
+            "--phase1-play-frames",
+            "5",
             "--no-progress",
         ],
         capture_output=True,
@@ -185,6 +187,7 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     assert out.is_file() and out.with_suffix(".png").stat().st_size > 1000
     ck = load_checkpoint(out)
     assert (ck.config.demos, ck.config.play, ck.config.chunk) == (4, 4, 2)
+    assert ck.config.phase1_play_frames == 5
     assert ck.config.model.explicit_from_keypoints is False  # the one head for both kinds
     assert preset("fast", "explicit").model.explicit_from_keypoints is True
     assert sorted(ck.meta["train_episodes"] + ck.meta["val_episodes"]) == [0, 1, 2, 3]
@@ -680,3 +683,53 @@ def test_every_batch_trains_a_batchnorm_and_every_window_comes_once(
     if len(pool) > 1:
         assert all(len(b) >= 2 for b in shuffled)
     assert sorted(np.concatenate(shuffled).tolist()) == pool.tolist()
+
+
+def test_play_frames_in_phase1_add_to_l_explicit_and_leave_l_policy_alone(
+    tiny_pick_dataset: Path,
+) -> None:
+    from civil.trainer.data import chunked_batches
+    from civil.trainer.model import CivilModel
+    from civil.trainer.train import Phase1, explicit_loss, marked_play_frames
+
+    cfg = tiny("civil")
+    frames = load_frames(tiny_pick_dataset)
+    play = marked_play_frames(frames)
+    assert len(play) and not torch.isnan(frames.markers[torch.from_numpy(play)]).any()
+    model = CivilModel(cfg.model, with_causal=False).eval()  # batch-independent BatchNorm
+    batch = chunked_batches(frames, [0], cfg.model.history, 16, 16, np.random.default_rng(0))[0]
+    extra = play[:: max(1, len(play) // 8)]
+    both = torch.from_numpy(np.concatenate([batch.frames, extra]))
+    phase1 = Phase1(model, marker_loss=True)
+    with torch.no_grad():
+        alone = phase1(frames.static[batch.frames], frames.ego[batch.frames], batch, frames)
+        mixed = phase1(frames.static[both], frames.ego[both], batch, frames, extra)
+        explicit = model.encoders(frames.static[both], frames.ego[both])[0]
+        expected = explicit_loss(model, explicit, frames.markers[both])
+    torch.testing.assert_close(mixed[0], alone[0])  # the policy sees the batch only
+    torch.testing.assert_close(mixed[1], expected)  # L_explicit sees the play frames too
+    assert not torch.isclose(mixed[1], alone[1])
+
+
+@pytest.mark.parametrize("method", ["civil", "bc"])
+def test_each_phase1_batch_shows_the_asked_play_frames_where_markers_train(
+    tiny_pick_dataset: Path, monkeypatch: pytest.MonkeyPatch, method: str
+) -> None:
+    from civil.trainer import train as train_module
+
+    frames = load_frames(tiny_pick_dataset)
+    play = set(train_module.marked_play_frames(frames).tolist())
+    played, sizes_match = [], []
+    real = train_module.Phase1.forward
+
+    def spy(self, static, ego, batch, frames, extra=None):
+        played.append(0 if extra is None else len(set(extra.tolist()) & play))
+        sizes_match.append(len(static) == len(batch.frames) + (0 if extra is None else len(extra)))
+        return real(self, static, ego, batch, frames, extra)
+
+    monkeypatch.setattr(train_module.Phase1, "forward", spy)
+    train(tiny_pick_dataset, replace(tiny(method, epochs=1, phase2=0), phase1_play_frames=6))
+    assert played and all(sizes_match)
+    assert set(played) == ({6} if method == "civil" else {0})  # BC trains no markers
+    with pytest.raises(ValueError, match="phase1_play_frames must be >= 0"):
+        replace(tiny("civil"), phase1_play_frames=-1)
