@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from civil.runtime.controller import Gripper
 from civil.runtime.policy import PolicyRunner
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.env import SimEnv
@@ -82,7 +83,7 @@ def rollout(env: SimEnv, runner: PolicyRunner, seed: int, true_explicit: bool = 
     )
     camera = static_camera_pose()
     supervised = runner.meta.method in ("civil", "explicit")
-    closed, close_xy, errors = False, None, []
+    gripper, close_xy, errors = Gripper(), None, []
     norm = {k: np.asarray(v) for k, v in runner.meta.common["normalisation"].items()}
     held = None  # the last true reading, normalised
     for _ in range(MAX_STEPS):
@@ -97,8 +98,8 @@ def rollout(env: SimEnv, runner: PolicyRunner, seed: int, true_explicit: bool = 
             static = replace(static, explicit=held)
         runner.push(obs.state, static, runner.encode_ego(obs.ego))
         a = runner.act()
-        was = closed
-        closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
+        was = gripper.closed
+        closed = gripper.update(float(a[7]))
         hand = env.world.grasp_pose()[0]
         if closed and not was and close_xy is None and hand[2] < GRASP_HEIGHT_M:
             close_xy = np.asarray(hand[:2])

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from civil.runtime.controller import Gripper
 from civil.runtime.policy import PolicyRunner
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.env import SimEnv
@@ -79,7 +80,7 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
     camera = static_camera_pose()
     supervised = runner.meta.method in ("civil", "explicit")
     errors: list[list[float]] = [[] for _ in scenario.marked]
-    point, lowest, closed = None, np.inf, bool(scenario.in_gripper)
+    point, lowest, gripper = None, np.inf, Gripper(bool(scenario.in_gripper))
     for _ in range(MAX_STEPS):
         static = runner.encode_static(obs.static)
         if supervised:
@@ -92,8 +93,8 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
                     )
         runner.push(obs.state, static, runner.encode_ego(obs.ego))
         a = runner.act()
-        was = closed
-        closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
+        was = gripper.closed
+        closed = gripper.update(float(a[7]))
         hand = world.grasp_pose()[0]
         if task == "light" and hand[2] < LOW_M and hand[2] < lowest:
             lowest, point = float(hand[2]), np.asarray(hand[:2])

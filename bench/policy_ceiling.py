@@ -29,6 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from civil.runtime.controller import Gripper
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.dataset import Dataset
 from civil.sim_robot.env import SimEnv
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 obs = env.reset(scenario)
                 marked = [env.world.objects[n] for n in scenario.marked]
                 window: deque = deque(maxlen=cfg.window)
-                closed = bool(scenario.in_gripper)
+                gripper = Gripper(bool(scenario.in_gripper))
                 explicit = torch.zeros(1, cfg.marker_dim)
                 light = torch.zeros(1, cfg.static_implicit_dim)
                 if task != "pick":
@@ -169,8 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                     cols = [torch.stack([w[i] for w in window], 1) for i in range(4)]
                     with torch.no_grad():
                         a = model.act(*cols)[0].numpy()
-                    closed = a[7] > 0.6 or (closed and a[7] >= 0.4)  # the runtime's hysteresis
-                    env.step(np.append(a[:7], float(closed)))
+                    env.step(np.append(a[:7], float(gripper.update(float(a[7])))))
                     obs = env.observe()
                     if env.success() or env.failed:
                         break
