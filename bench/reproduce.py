@@ -24,7 +24,8 @@ changes the speed, not the schedule, and is not recorded; nor is ``--retries``, 
 episodes stopped by a loaded machine (stale frames, missed deadlines) each evaluation runs
 again instead of failing. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
---first-window-weight``) and is recorded in the recipe. Reproductions side by side may
+--first-window-weight``) and is recorded in the recipe; so is ``--phase1-play-frames``,
+play frames in each phase-1 batch for L_explicit (``civil-train --phase1-play-frames``). Reproductions side by side may
 share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
@@ -203,6 +204,7 @@ def one_run(
     threads: int | None = None,
     first_window_weight: float | None = None,
     retries: int = 0,
+    phase1_play_frames: int | None = None,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -234,6 +236,11 @@ def one_run(
                 []
                 if first_window_weight is None
                 else ["--first-window-weight", str(first_window_weight)]
+            ),
+            *(
+                []
+                if phase1_play_frames is None
+                else ["--phase1-play-frames", str(phase1_play_frames)]
             ),
         ],
     )
@@ -418,6 +425,12 @@ def main(argv: list[str] | None = None) -> int:
         "(civil-train --first-window-weight; recorded in the recipe)",
     )
     p.add_argument(
+        "--phase1-play-frames",
+        type=int,
+        help="play frames in each phase-1 batch for L_explicit alone, for every method "
+        "that trains markers (civil-train --phase1-play-frames; recorded in the recipe)",
+    )
+    p.add_argument(
         "--retries",
         type=int,
         default=3,
@@ -440,6 +453,8 @@ def main(argv: list[str] | None = None) -> int:
             TrainConfig(first_window_weight=args.first_window_weight)
         except ValueError as exc:
             p.error(str(exc))
+    if args.phase1_play_frames is not None and args.phase1_play_frames < 0:
+        p.error("--phase1-play-frames must be >= 0")
     if not args.report_only:
         preset_cfg = TrainConfig()
         # the phase-1 epochs the runs train for: --epochs, or the preset's
@@ -447,6 +462,8 @@ def main(argv: list[str] | None = None) -> int:
         recipe = {"epochs": epochs, "chunk": preset_cfg.chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
             recipe["first_window_weight"] = args.first_window_weight
+        if args.phase1_play_frames is not None:
+            recipe["phase1_play_frames"] = args.phase1_play_frames
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
             recipe["pooled"] = True
         if preset_cfg.precise_norm:  # and before precise BatchNorm
@@ -482,6 +499,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.threads,
                     args.first_window_weight,
                     args.retries,
+                    args.phase1_play_frames,
                 )
                 is None
             )

@@ -155,6 +155,20 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     )
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --first-window-weight 10.0")
+    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, phase1_play_frames=24) is None
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert last.endswith("--no-progress --phase1-play-frames 24")
+    with_play = tmp_path / "with-play"
+    assert (
+        reproduce.main(
+            ["--out", str(with_play), "--tasks", "pick", "--phase1-play-frames", "24", "--dry-run"]
+        )
+        == 0
+    )
+    assert json.loads((with_play / "recipe.json").read_text())["phase1_play_frames"] == 24
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(with_play), "--phase1-play-frames", "-1", "--dry-run"])
+    assert exc.value.code == 2 and "--phase1-play-frames must be >= 0" in capsys.readouterr().err
     weighted = tmp_path / "weighted"
     assert (
         reproduce.main(
