@@ -25,8 +25,8 @@ episodes stopped by a loaded machine (stale frames, missed deadlines) each evalu
 again instead of failing. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
 --first-window-weight``) and is recorded in the recipe; so is ``--phase1-play-frames``,
-play frames in each phase-1 batch for L_explicit (``civil-train --phase1-play-frames``). Reproductions side by side may
-share a (task, seed): the collection of a seed's dataset holds a lock on it
+play frames in each phase-1 batch for L_explicit (``civil-train --phase1-play-frames``).
+Reproductions side by side may share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
@@ -448,13 +448,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--threads must be >= 1")
     if args.retries < 0:
         p.error("--retries must be >= 0")
-    if args.first_window_weight is not None:
-        try:  # the trainer's own check, before any collection
-            TrainConfig(first_window_weight=args.first_window_weight)
-        except ValueError as exc:
-            p.error(str(exc))
-    if args.phase1_play_frames is not None and args.phase1_play_frames < 0:
-        p.error("--phase1-play-frames must be >= 0")
+    given = {
+        k: getattr(args, k)
+        for k in ("first_window_weight", "phase1_play_frames")
+        if getattr(args, k) is not None
+    }
+    try:  # the trainer's own checks, before any collection
+        TrainConfig(**given)
+    except ValueError as exc:
+        p.error(str(exc))
     if not args.report_only:
         preset_cfg = TrainConfig()
         # the phase-1 epochs the runs train for: --epochs, or the preset's

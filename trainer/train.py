@@ -208,8 +208,6 @@ class Phase1(nn.Module):
 def marked_play_frames(frames: Frames) -> np.ndarray:
     """The play frames on which every marker was seen: where L_explicit has a target."""
     idx = episode_frames(frames.play)
-    if not len(idx):
-        return idx
     return idx[~torch.isnan(frames.markers[torch.from_numpy(idx)]).any(dim=1).numpy()]
 
 

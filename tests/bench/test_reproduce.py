@@ -168,7 +168,9 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     assert json.loads((with_play / "recipe.json").read_text())["phase1_play_frames"] == 24
     with pytest.raises(SystemExit) as exc:
         reproduce.main(["--out", str(with_play), "--phase1-play-frames", "-1", "--dry-run"])
-    assert exc.value.code == 2 and "--phase1-play-frames must be >= 0" in capsys.readouterr().err
+    assert (
+        exc.value.code == 2 and "phase1_play_frames must be >= 0, got -1" in capsys.readouterr().err
+    )
     weighted = tmp_path / "weighted"
     assert (
         reproduce.main(
