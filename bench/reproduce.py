@@ -24,8 +24,9 @@ changes the speed, not the schedule, and is not recorded; nor is ``--retries``, 
 episodes stopped by a loaded machine (stale frames, missed deadlines) each evaluation runs
 again instead of failing. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
---first-window-weight``) and is recorded in the recipe; so is ``--phase1-play-frames``,
-play frames in each phase-1 batch for L_explicit (``civil-train --phase1-play-frames``).
+--first-window-weight``) and is recorded in the recipe; so are the play frames in each
+phase-1 batch for L_explicit (``--phase1-play-frames``, default the preset's; recorded
+when not 0).
 Reproductions side by side may share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
@@ -464,8 +465,13 @@ def main(argv: list[str] | None = None) -> int:
         recipe = {"epochs": epochs, "chunk": preset_cfg.chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
             recipe["first_window_weight"] = args.first_window_weight
-        if args.phase1_play_frames is not None:
-            recipe["phase1_play_frames"] = args.phase1_play_frames
+        play_frames = (
+            preset_cfg.phase1_play_frames
+            if args.phase1_play_frames is None
+            else args.phase1_play_frames
+        )
+        if play_frames:  # folders trained before phase 1 saw play frames lack it
+            recipe["phase1_play_frames"] = play_frames
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
             recipe["pooled"] = True
         if preset_cfg.precise_norm:  # and before precise BatchNorm

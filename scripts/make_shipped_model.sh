@@ -12,7 +12,8 @@ civil-collect --task pick --episodes 40 --play 40 --seed 20000 --split train --o
 civil-data check "$work/pick.hdf5"
 # The same data and command as the seed-2 CIVIL run of
 # `bench/reproduce.py --tasks pick --demos 40 --epochs 100 --threads 1` (docs/RESULTS.md,
-# fifteenth round): collection seed 20000, training seed 2, 100 phase-1 epochs, one thread.
+# twentieth round): collection seed 20000, training seed 2, 100 phase-1 epochs, the fast
+# preset's 24 play frames in each phase-1 batch, one thread.
 civil-train "$work/pick.hdf5" --method civil --preset fast --demos 40 --seed 2 --epochs 100 --threads 1 --out "$work/civil.pt"
 rm -rf "$work/export"
 civil-export "$work/civil.pt" --out "$work/export"

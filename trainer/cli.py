@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--phase1-play-frames",
         type=int,
         help="play frames added to each phase-1 batch for L_explicit alone, so that f_psi "
-        "learns the markers beyond the demonstrations' states (default 0: demonstrations only)",
+        "learns the markers beyond the demonstrations' states (default: the preset's, fast "
+        "24, paper 0: demonstrations only)",
     )
     p.add_argument(
         "--phase2-select",

@@ -221,11 +221,13 @@ class TrainConfig:
     # (RESULTS.md, tenth round).
     first_window_weight: float = 1.0
     # Play frames added to each phase-1 batch for L_explicit alone (0: phase 1 trains on
-    # demonstrations only, as the paper's). Play is recorded over the test distribution's
-    # whole table; with f_psi supervised on demonstration frames only, it was 21-27 mm off
-    # on the policy's own rollout frames against 6.5-12 mm on the demonstrations, and the
-    # causal encoders learn to copy it there (RESULTS.md, eighteenth round).
-    phase1_play_frames: int = 0
+    # demonstrations only, as the paper's, and the paper preset). Play is recorded over the
+    # test distribution's whole table; with f_psi supervised on demonstration frames only,
+    # it was 21-27 mm off on the policy's own rollout frames against 6.5-12 mm on the
+    # demonstrations, and the causal encoders learn to copy it there (RESULTS.md,
+    # eighteenth round). With 24 a batch (about 56 demonstration frames), pick's success on
+    # unseen regions rose on every seed (RESULTS.md, nineteenth and twentieth rounds).
+    phase1_play_frames: int = 24
     # Before each validation, recompute every BatchNorm's running statistics over the
     # training frames with the epoch's weights ("precise BatchNorm"), so that the epoch is
     # validated, kept and exported with the statistics of its own weights, not with
@@ -286,6 +288,7 @@ class TrainConfig:
         d = dict(d)
         d["model"] = ModelConfig.from_dict(d["model"])
         d.setdefault("precise_norm", False)  # saved before precise BatchNorm existed
+        d.setdefault("phase1_play_frames", 0)  # and before phase 1 saw play frames
         return cls(**d)
 
 
@@ -314,6 +317,7 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
             val_fraction=0.1,
             shift_px=0,
             detach_explicit=False,
+            phase1_play_frames=0,  # the paper's phase 1 trains on demonstrations only
         )
     else:
         raise ValueError(f"preset must be one of {PRESETS}, got {name!r}")

@@ -158,14 +158,20 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, phase1_play_frames=24) is None
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --phase1-play-frames 24")
-    with_play = tmp_path / "with-play"
-    assert (
-        reproduce.main(
-            ["--out", str(with_play), "--tasks", "pick", "--phase1-play-frames", "24", "--dry-run"]
-        )
-        == 0
-    )
+    with_play = tmp_path / "with-play"  # the preset's play frames, recorded
+    assert reproduce.main(["--out", str(with_play), "--tasks", "pick", "--dry-run"]) == 0
     assert json.loads((with_play / "recipe.json").read_text())["phase1_play_frames"] == 24
+    with pytest.raises(SystemExit) as exc:  # the same folder without them: refused
+        reproduce.main(["--out", str(with_play), "--phase1-play-frames", "0", "--dry-run"])
+    assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
+    before_play = tmp_path / "before-play"  # a folder trained before phase 1 saw play
+    keys = {"chunk": 4, "pooled": True, "precise_norm": True, "explicit_from_keypoints": True}
+    reproduce.check_recipe(before_play, {"epochs": 100, **keys})
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(before_play), "--tasks", "pick", "--dry-run"])
+    assert exc.value.code == 2 and "'phase1_play_frames': 24" in capsys.readouterr().err
+    args = ["--out", str(before_play), "--tasks", "pick", "--phase1-play-frames", "0", "--dry-run"]
+    assert reproduce.main(args) == 0  # resumes as it was trained
     with pytest.raises(SystemExit) as exc:
         reproduce.main(["--out", str(with_play), "--phase1-play-frames", "-1", "--dry-run"])
     assert (
@@ -215,7 +221,7 @@ def test_a_folder_made_when_the_preset_trained_50_epochs_resumes_only_at_50(
     with pytest.raises(SystemExit) as exc:
         reproduce.main(args)
     assert exc.value.code == 2 and "'epochs': 100" in capsys.readouterr().err
-    assert reproduce.main([*args, "--epochs", "50"]) == 0
+    assert reproduce.main([*args, "--epochs", "50", "--phase1-play-frames", "0"]) == 0
     new = tmp_path / "new"
     assert reproduce.main(["--out", str(new), *args[2:]]) == 0
     assert json.loads((new / "recipe.json").read_text())["epochs"] == 100  # the preset's, named

@@ -733,3 +733,8 @@ def test_each_phase1_batch_shows_the_asked_play_frames_where_markers_train(
     assert set(played) == ({6} if method == "civil" else {0})  # BC trains no markers
     with pytest.raises(ValueError, match="phase1_play_frames must be >= 0"):
         replace(tiny("civil"), phase1_play_frames=-1)
+    assert preset("fast", method).phase1_play_frames == 24
+    assert preset("paper", method).phase1_play_frames == 0  # the paper's phase 1
+    old = tiny(method).to_dict()
+    del old["phase1_play_frames"]  # a checkpoint saved before the option trained without
+    assert TrainConfig.from_dict(old).phase1_play_frames == 0
