@@ -29,10 +29,17 @@ from civil.trainer.data import Normalisation, load_frames, split_episodes, windo
 from civil.trainer.train import train
 
 
-def tiny(method: str, epochs: int = 4, phase2: int = 2, precise_norm: bool = False):
+def tiny(
+    method: str,
+    epochs: int = 4,
+    phase2: int = 2,
+    precise_norm: bool = False,
+    phase1_play_frames: int = 0,
+):
     """The fast preset on small images. Precise BatchNorm (a pass over the training
-    frames before each validation, about a sixth of a tiny training) is off unless a test
-    asks for it: the precise-norm test and the short training, which runs the preset."""
+    frames before each validation, about a sixth of a tiny training) and phase 1's play
+    frames (about a tenth) are off unless a test asks for them: the tests of each, and the
+    short training, which runs the preset."""
     cfg = preset(
         "fast",
         method,
@@ -43,6 +50,7 @@ def tiny(method: str, epochs: int = 4, phase2: int = 2, precise_norm: bool = Fal
         ego_size=(48, 48),
         seed=3,
         precise_norm=precise_norm,
+        phase1_play_frames=phase1_play_frames,
     )
     return cfg
 
@@ -91,7 +99,11 @@ def test_a_subset_of_demos_and_play_is_the_first_episodes(tiny_pick_dataset: Pat
 
 @pytest.mark.parametrize("method", ["civil", "bc"])
 def test_short_training_lowers_the_losses(tiny_pick_dataset: Path, method: str) -> None:
-    result = train(tiny_pick_dataset, tiny(method, epochs=5, phase2=3, precise_norm=True))
+    play = preset("fast", method).phase1_play_frames
+    result = train(
+        tiny_pick_dataset,
+        tiny(method, epochs=5, phase2=3, precise_norm=True, phase1_play_frames=play),
+    )
     h = result.history
     p1 = [v for v, ph in zip(h["train_policy"], h["phase"], strict=True) if ph == 1]
     assert p1[-1] < p1[0]
