@@ -455,23 +455,17 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, k) is not None
     }
     try:  # the trainer's own checks, before any collection
-        TrainConfig(**given)
+        preset_cfg = TrainConfig(**given)  # the fast preset, with what was given
     except ValueError as exc:
         p.error(str(exc))
     if not args.report_only:
-        preset_cfg = TrainConfig()
         # the phase-1 epochs the runs train for: --epochs, or the preset's
         epochs = preset_cfg.epochs if args.epochs is None else args.epochs
         recipe = {"epochs": epochs, "chunk": preset_cfg.chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
             recipe["first_window_weight"] = args.first_window_weight
-        play_frames = (
-            preset_cfg.phase1_play_frames
-            if args.phase1_play_frames is None
-            else args.phase1_play_frames
-        )
-        if play_frames:  # folders trained before phase 1 saw play frames lack it
-            recipe["phase1_play_frames"] = play_frames
+        if preset_cfg.phase1_play_frames:  # folders trained before phase 1 saw play lack it
+            recipe["phase1_play_frames"] = preset_cfg.phase1_play_frames
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
             recipe["pooled"] = True
         if preset_cfg.precise_norm:  # and before precise BatchNorm
