@@ -13,6 +13,13 @@ implicit and egocentric features are zero, except on light and stack, where the 
 implicit feature is the true light (+1 on, -1 off): the one thing there the markers do not
 say. A marker out of view keeps its last reading. Runs in-process (SimEnv), not through
 the runtime: it measures the learning problem, not the robot loop.
+
+On light and stack it also says how each test and train episode ended, with
+``bench/outcomes.py``'s decisive moment (light: the lowest press; stack: the first
+release): ``{split}_went_target`` / ``_other`` / ``_elsewhere`` / ``_never`` and the
+median horizontal distance then to the target. Stack adds the red block's height then
+above where it would sit on the target (``{split}_release_height_mm_median``): a block let
+go high drops and may slide off.
 """
 
 from __future__ import annotations
@@ -29,11 +36,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scripts
+
+from outcomes import LOW_M, OUTCOMES, classify, other_object
+
 from civil.runtime.controller import Gripper
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.dataset import Dataset
 from civil.sim_robot.env import SimEnv
-from civil.sim_robot.tasks import sample_scenario
+from civil.sim_robot.tasks import BLOCK, sample_scenario
 from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
@@ -77,6 +88,56 @@ def light_of_demos(path: Path) -> list[float]:
             1.0 if json.loads(ds.group(n).attrs["scenario"])["light_on"] else -1.0
             for n in ds.names()
         ]
+
+
+class Moment:
+    """An episode's decisive moment on light or stack (``bench/outcomes.py``'s): where the
+    hand pressed lowest (light) or the red block was at the first release (stack)."""
+
+    def __init__(self, env: SimEnv, scenario) -> None:
+        self.env, self.task = env, scenario.task
+        other = other_object(scenario.marked, scenario.target)
+        poses = {n: env.world.object_pose(n)[0] for n in (scenario.target, other)}
+        self.target, self.other = poses[scenario.target], poses[other]
+        self.point: np.ndarray | None = None
+        self.height = np.nan  # m, stack: the red block above its place on the target
+        self._lowest = np.inf
+
+    def watch(self, was_closed: bool, closed: bool) -> None:
+        """Called each step before the action, with the gripper before and after it."""
+        if self.task == "light":
+            hand = self.env.world.grasp_pose()[0]
+            if hand[2] < LOW_M and hand[2] < self._lowest:
+                self._lowest, self.point = float(hand[2]), np.asarray(hand[:2])
+        elif was_closed and not closed and self.point is None:
+            red = self.env.world.object_pose("red block")[0]
+            self.point = np.asarray(red[:2])
+            self.height = float(red[2] - (self.target[2] + BLOCK))
+
+    @property
+    def outcome(self) -> str:
+        return classify(self.point, self.target[:2], self.other[:2], NEAR_M)
+
+    @property
+    def to_target_m(self) -> float:
+        return np.nan if self.point is None else float(np.linalg.norm(self.point - self.target[:2]))
+
+
+NEAR_M = 0.05  # outcomes.py's default: within this of an object, the moment is at it
+
+
+def summarise_moments(split: str, moments: list[Moment]) -> dict[str, float]:
+    """Fractions of each outcome, and the medians of the distance and (stack) height."""
+    n = len(moments)
+    out = {f"{split}_went_{k}": sum(m.outcome == k for m in moments) / n for k in OUTCOMES}
+    for key, values in (
+        ("to_target_mm_median", [m.to_target_m for m in moments]),
+        ("release_height_mm_median", [m.height for m in moments]),
+    ):
+        finite = [v for v in values if np.isfinite(v)]
+        if finite:
+            out[f"{split}_{key}"] = 1000 * float(np.median(finite))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,10 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for split in ("train", "test"):
             outcomes: list[tuple[bool, bool]] = []  # (seen, success) per scenario
+            moments: list[Moment] = []
             for seed in range(args.episodes):
                 scenario = sample_scenario(task, split, seed)
                 obs = env.reset(scenario)
                 marked = [env.world.objects[n] for n in scenario.marked]
+                moment = Moment(env, scenario) if task != "pick" else None
                 window: deque = deque(maxlen=cfg.window)
                 gripper = Gripper(bool(scenario.in_gripper))
                 explicit = torch.zeros(1, cfg.marker_dim)
@@ -170,11 +233,17 @@ def main(argv: list[str] | None = None) -> int:
                     cols = [torch.stack([w[i] for w in window], 1) for i in range(4)]
                     with torch.no_grad():
                         a = model.act(*cols)[0].numpy()
-                    env.step(np.append(a[:7], float(gripper.update(float(a[7])))))
+                    was = gripper.closed
+                    closed = gripper.update(float(a[7]))
+                    if moment is not None:
+                        moment.watch(was, closed)
+                    env.step(np.append(a[:7], float(closed)))
                     obs = env.observe()
                     if env.success() or env.failed:
                         break
                 outcomes.append((scenario.seen, bool(env.success())))
+                if moment is not None:
+                    moments.append(moment)
             results[f"{split}_success_rate"] = sum(ok for _, ok in outcomes) / args.episodes
             for name, seen in (("seen", True), ("unseen", False)):
                 part = [ok for s, ok in outcomes if s == seen]
@@ -182,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
                     sum(part) / len(part) if part else float("nan")
                 )
                 results[f"{split}_{name}_episodes"] = len(part)
+            if moments:
+                results.update(summarise_moments(split, moments))
     finally:
         env.close()
     out = {

@@ -16,8 +16,9 @@ regions reported apart. Every step is the project's own command line, run as a s
 ``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
 (``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
 the preset's batching, ``chunk``, whether its small CNN has the pooled features and
-whether its BatchNorm statistics are recomputed before each validation, and whether the
-explicit features come from the keypoints alone) in
+whether its BatchNorm statistics are recomputed before each validation, whether the
+explicit features come from the keypoints alone, and the control steps its collections
+record after success, ``civil-collect``'s per-task tail) in
 ``recipe.json`` and refuses another one, so a
 resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
 changes the speed, not the schedule, and is not recorded; nor is ``--retries``, how many
@@ -52,6 +53,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from civil.sim_robot.collect import SUCCESS_TAIL
 from civil.trainer.config import TrainConfig
 
 METHODS = ("civil", "bc", "explicit", "implicit")
@@ -472,6 +474,9 @@ def main(argv: list[str] | None = None) -> int:
             recipe["precise_norm"] = True
         if preset_cfg.model.explicit_from_keypoints:  # and before the explicit head of its own
             recipe["explicit_from_keypoints"] = True
+        tails = {task: n for task, n in SUCCESS_TAIL.items() if n}
+        if tails:  # and data collected before stack's demonstrations kept the release
+            recipe["success_tail"] = tails
         problem = check_recipe(args.out, recipe)
         if problem:
             p.error(problem)

@@ -15,6 +15,12 @@ own: the demonstrations then show how the expert corrects a deviation, which a p
 needs to recover from its own errors (the DART recipe). A human teleoperator's
 demonstrations hold such corrections naturally; a scripted expert's perfect paths do not.
 
+An episode ends when the task succeeds, or a few control steps after (``--tail-steps``;
+the task's default from ``SUCCESS_TAIL``), the expert going on as a teleoperator goes on a
+moment before stopping the recording. Stack's success is the release itself: ended there,
+a demonstration holds one frame of the gripper opening, too few for a policy to learn when
+to let go.
+
 Play episodes put the task's objects in new places (drawn from the test distribution, with
 seeds no evaluation uses) and record observations, markers and masks, but no actions.
 """
@@ -66,6 +72,11 @@ MAX_STEPS = 150  # control steps per episode (15 s at 10 Hz)
 ACTION_NOISE = 0.0  # rad/s, stationary std of the executed-action perturbation per joint
 NOISE_CORRELATION = 0.7  # per control step: the perturbation drifts over about 0.3 s
 NOISE_FADE_M = 0.08  # the perturbation fades out within this distance of each waypoint
+# Control steps recorded after the task succeeds, per task. Stack succeeds the moment the
+# gripper lets go, so its demonstrations keep the expert's wait with the gripper open (it
+# waits 6 steps). Pick closes the gripper well before it succeeds and light never moves it:
+# they end at success, as their published results were collected.
+SUCCESS_TAIL = {"pick": 0, "light": 0, "stack": 5}
 
 
 class ActionNoise:
@@ -109,6 +120,7 @@ class CollectConfig:
     # Whether the masked images y' keep the robot's own body (it is no distractor: its pose
     # is the state). Off, as in the paper: on pick it measured 0.64 against 0.76 (RESULTS.md).
     keep_robot: bool = False
+    tail_steps: int | None = None  # after success; None: the task's SUCCESS_TAIL
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -126,6 +138,13 @@ class CollectConfig:
             )
         if self.max_steps <= 0:
             raise ValueError(f"CollectConfig.max_steps must be positive, got {self.max_steps}")
+        if self.tail_steps is not None and self.tail_steps < 0:
+            raise ValueError(f"CollectConfig.tail_steps must be >= 0, got {self.tail_steps}")
+
+    @property
+    def tail(self) -> int:
+        """Control steps recorded after the task succeeds."""
+        return SUCCESS_TAIL[self.task] if self.tail_steps is None else self.tail_steps
 
 
 @dataclass
@@ -200,9 +219,11 @@ def run_episode(
     record_actions: bool,
     noise: ActionNoise | None = None,
     controller: Callable[[Observation], np.ndarray] | None = None,
+    tail_steps: int = 0,
 ) -> tuple[Episode, bool]:
-    """Run the expert on one scenario; return the recorded episode and whether it succeeded.
-    With ``noise`` the executed actions are perturbed; the recorded ones are the expert's.
+    """Run the expert on one scenario; return the recorded episode and whether it succeeded
+    (within ``max_steps``). With ``noise`` the executed actions are perturbed; the recorded
+    ones are the expert's. After success it records ``tail_steps`` more steps, then ends.
 
     ``controller`` drives the robot in the expert's place: called with each observation,
     it returns the action u (7 joint velocities, the gripper command) that is executed and,
@@ -217,7 +238,10 @@ def run_episode(
     rows: dict[str, list[np.ndarray]] = {k: [] for k in Episode.OBS_KEYS}
     actions: list[np.ndarray] = []
     success = False
-    for _ in range(max_steps):
+    tail = None  # steps still to record once the task has succeeded
+    for _ in range(max_steps + tail_steps):
+        if tail is None and len(actions) == max_steps:
+            break
         u = expert.act() if expert is not None else np.asarray(controller(obs), np.float32)
         rows["state"].append(obs.state)
         rows["static_image"].append(obs.static)
@@ -227,10 +251,11 @@ def run_episode(
             rows[k].append(v)
         actions.append(u.astype(np.float32))
         env.step(u if noise is None else noise(u, expert.distance))
-        if env.success():
-            success = True
-            break
-        if env.failed:
+        if tail is None and env.success():
+            success, tail = True, tail_steps
+        elif tail is not None:
+            tail -= 1
+        if tail == 0 or env.failed:
             break
         obs = env.observe()
     episode = Episode(
@@ -335,8 +360,10 @@ def collect(
                 config.max_steps,
                 record_actions=demo,
                 noise=ActionNoise(config.action_noise, seed=index),
+                tail_steps=config.tail,
             )
             episode.attrs["source_index"] = index
+            episode.attrs["tail_steps"] = config.tail
             episode.attrs["action_noise"] = config.action_noise
             episode.attrs["robot_in_mask"] = config.keep_robot
             return episode, ok
@@ -430,6 +457,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the robot's own body in the masked images y' (default: masked out)",
     )
+    p.add_argument(
+        "--tail-steps",
+        type=int,
+        metavar="N",
+        help="control steps recorded after the task succeeds (default: the task's, "
+        + ", ".join(f"{t} {n}" for t, n in SUCCESS_TAIL.items())
+        + ")",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -453,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
             append=args.append,
             action_noise=args.action_noise,
             keep_robot=args.keep_robot,
+            tail_steps=args.tail_steps,
             progress=not args.no_progress,
         )
         if config.scenarios is not None:

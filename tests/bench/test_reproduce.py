@@ -165,7 +165,13 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
         reproduce.main(["--out", str(with_play), "--phase1-play-frames", "0", "--dry-run"])
     assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
     before_play = tmp_path / "before-play"  # a folder trained before phase 1 saw play
-    keys = {"chunk": 4, "pooled": True, "precise_norm": True, "explicit_from_keypoints": True}
+    keys = {
+        "chunk": 4,
+        "pooled": True,
+        "precise_norm": True,
+        "explicit_from_keypoints": True,
+        "success_tail": {"stack": 5},
+    }
     reproduce.check_recipe(before_play, {"epochs": 100, **keys})
     with pytest.raises(SystemExit) as exc:
         reproduce.main(["--out", str(before_play), "--tasks", "pick", "--dry-run"])
@@ -187,6 +193,12 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     recorded = json.loads((weighted / "recipe.json").read_text())
     assert recorded["first_window_weight"] == 10.0 and recorded["pooled"] is True
     assert recorded["precise_norm"] is True and recorded["explicit_from_keypoints"] is True
+    assert recorded["success_tail"] == {"stack": 5}
+    untailed = tmp_path / "before-tail"  # and one whose stack data ended at the release
+    reproduce.check_recipe(untailed, {k: v for k, v in recorded.items() if k != "success_tail"})
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(untailed), "--tasks", "light", "--dry-run"])
+    assert exc.value.code == 2 and "'success_tail': {'stack': 5}" in capsys.readouterr().err
     before = tmp_path / "before-pooled"  # a folder trained without the pooled features
     reproduce.check_recipe(before, {"epochs": None, "chunk": 4})
     with pytest.raises(SystemExit) as exc:
@@ -215,7 +227,13 @@ def test_a_folder_made_when_the_preset_trained_50_epochs_resumes_only_at_50(
     """Folders recorded "epochs": null for the preset's default, which was 50 then: they
     resume with --epochs 50 and are refused at the preset's 100 (no mixed schedules)."""
     old = tmp_path / "old"
-    keys = {"chunk": 4, "pooled": True, "precise_norm": True, "explicit_from_keypoints": True}
+    keys = {
+        "chunk": 4,
+        "pooled": True,
+        "precise_norm": True,
+        "explicit_from_keypoints": True,
+        "success_tail": {"stack": 5},
+    }
     reproduce.check_recipe(old, {"epochs": None, **keys})
     args = ["--out", str(old), "--tasks", "pick", "--seeds", "0", "--methods", "bc", "--dry-run"]
     with pytest.raises(SystemExit) as exc:

@@ -125,3 +125,57 @@ def test_a_controller_drives_in_the_experts_place_and_its_frames_are_annotated()
     # The untouched block's marker reading is the simulator's, on every frame.
     np.testing.assert_allclose(episode.markers[-1], truth, atol=1e-4)
     assert episode.static_mask.any() and episode.static_mask.mean() < 0.2
+
+
+def test_a_stack_demonstration_keeps_the_gripper_opening_after_success(tmp_path: Path) -> None:
+    from civil.sim_robot.collect import SUCCESS_TAIL, Annotator, run_episode
+    from civil.sim_robot.env import SimEnv
+    from civil.sim_robot.tasks import sample_scenario
+
+    assert CollectConfig(task="stack", out=tmp_path / "s.hdf5").tail == SUCCESS_TAIL["stack"] > 0
+    assert CollectConfig(task="pick", out=tmp_path / "p.hdf5").tail == 0
+    assert CollectConfig(task="pick", out=tmp_path / "p.hdf5", tail_steps=3).tail == 3
+    with pytest.raises(ValueError, match="tail_steps"):
+        CollectConfig(task="stack", out=tmp_path / "s.hdf5", tail_steps=-1)
+    scenario = sample_scenario("stack", "train", 0)
+    marked = scenario.marked
+    env = SimEnv(render=True)
+    try:
+        annotator = Annotator(lambda prompts, sc: marked)
+        cut, ok_cut = run_episode(env, scenario, annotator, marked, 150, record_actions=True)
+        tail, ok_tail = run_episode(
+            env, scenario, annotator, marked, 150, record_actions=True, tail_steps=5
+        )
+        still_stacked = env.success()
+    finally:
+        env.close()
+    assert ok_cut and ok_tail and still_stacked
+    assert len(tail) == len(cut) + 5
+    # The same expert up to success (a reset leaves PyBullet's contacts a hair apart).
+    np.testing.assert_allclose(tail.actions[: len(cut)], cut.actions, atol=0.01)
+    assert cut.actions[-1, 7] == 0.0 and np.all(cut.actions[:-1, 7] == 1.0)  # one open frame
+    assert np.all(tail.actions[len(cut) - 1 :, 7] == 0.0)  # and five more after it
+    assert tail.attrs["success"]
+
+
+def test_an_episode_that_never_succeeds_stops_at_max_steps() -> None:
+    from civil.sim_robot.collect import Annotator, run_episode
+    from civil.sim_robot.env import SimEnv
+    from civil.sim_robot.tasks import sample_scenario
+
+    scenario = sample_scenario("stack", "train", 0)
+    env = SimEnv(render=False)
+    try:
+        episode, ok = run_episode(
+            env,
+            scenario,
+            Annotator(lambda prompts, sc: scenario.marked),
+            scenario.marked,
+            4,
+            record_actions=True,
+            controller=lambda obs: np.zeros(8, np.float32) + np.eye(8, dtype=np.float32)[7],
+            tail_steps=5,
+        )
+    finally:
+        env.close()
+    assert not ok and len(episode) == 4
