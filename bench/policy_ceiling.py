@@ -140,6 +140,20 @@ def summarise_moments(split: str, moments: list[Moment]) -> dict[str, float]:
     return out
 
 
+def targets_of_demos(path: Path, marked: tuple[str, ...]) -> list[int]:
+    """Per demonstration (load_frames' order), which marker slot its target is."""
+    with Dataset(path) as ds:
+        return [
+            marked.index(json.loads(ds.group(n).attrs["scenario"])["target"]) for n in ds.names()
+        ]
+
+
+def target_everywhere(readings: torch.Tensor, target: int) -> torch.Tensor:
+    """Marker readings (..., 6m) with every slot reading the target's (``--target-only``)."""
+    n = readings.shape[-1] // 6
+    return readings[..., 6 * target : 6 * target + 6].repeat(*([1] * (readings.dim() - 1)), n)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("data", type=Path)
@@ -148,6 +162,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-grasp-point", action="store_true")
     p.add_argument("--action-space", choices=ACTION_SPACES, default="joint")
     p.add_argument("--relative-markers", action="store_true")
+    p.add_argument(
+        "--target-only",
+        action="store_true",
+        help="light, stack: every marker slot reads the target's, so there is no choice "
+        "left to make (what the choice costs the policy)",
+    )
     p.add_argument("--episodes", type=int, default=10, help="per split (train, test)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
@@ -155,6 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     frames = load_frames(args.data)
     task = frames.meta.task
+    if args.target_only and task == "pick":
+        p.error("--target-only: pick has one marker, there is no choice to take away")
+    if args.target_only:
+        for (start, length), t in zip(
+            frames.episodes, targets_of_demos(args.data, frames.meta.marked), strict=True
+        ):
+            rows = slice(start, start + length)
+            frames.markers[rows] = target_everywhere(frames.markers[rows], t)
     cfg = preset(
         "fast",
         "civil",
@@ -220,12 +248,16 @@ def main(argv: list[str] | None = None) -> int:
                 if task != "pick":
                     light[0, 0] = 1.0 if scenario.light_on else -1.0
                 for _ in range(200):
-                    b = marker_readings(
-                        [env.world.object_pose(n) for n in scenario.marked],
-                        visible(obs.static_seg, marked),
-                        camera,
+                    b = torch.from_numpy(
+                        marker_readings(
+                            [env.world.object_pose(n) for n in scenario.marked],
+                            visible(obs.static_seg, marked),
+                            camera,
+                        )
                     )
-                    reading = (torch.from_numpy(b)[None] - model.marker_mean) / model.marker_std
+                    if args.target_only:
+                        b = target_everywhere(b, scenario.marked.index(scenario.target))
+                    reading = (b[None] - model.marker_mean) / model.marker_std
                     explicit = positions_only(hold(reading, explicit))
                     zeros = torch.zeros(1, cfg.static_implicit_dim)
                     step = (torch.from_numpy(obs.state)[None], explicit, light, zeros)
@@ -263,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         "grasp_point": cfg.grasp_point,
         "action_space": cfg.action_space,
         "relative_markers": cfg.relative_markers,
+        "target_only": args.target_only,
         "episodes_per_split": args.episodes,
         **fit,
         **results,

@@ -115,8 +115,18 @@ def test_feature_error_reports_both_encoders_per_split(
     from civil.trainer.config import preset
     from civil.trainer.train import train
 
+    # A report over any trained model: precise BatchNorm and phase 1's play frames, which
+    # the trainer's own tests cover, would triple this training's time.
     cfg = preset(
-        "fast", "civil", epochs=1, phase2_epochs=1, static_size=(64, 64), ego_size=(48, 48)
+        "fast",
+        "civil",
+        epochs=1,
+        phase2_epochs=1,
+        batch_windows=64,
+        static_size=(64, 64),
+        ego_size=(48, 48),
+        precise_norm=False,
+        phase1_play_frames=0,
     )
     result = train(tiny_pick_dataset, cfg)
     ckpt = tmp_path / "m.pt"

@@ -133,6 +133,23 @@ def test_ceiling_reads_each_demonstrations_light(ceiling, tiny_light_dataset: Pa
     assert lights == [1.0 if on else -1.0 for on in truth] and len(lights) == 4
 
 
+def test_ceiling_can_leave_the_policy_no_choice(ceiling, tiny_light_dataset: Path) -> None:
+    import torch
+
+    from civil.sim_robot.dataset import Dataset
+
+    marked = ("green button", "blue button")
+    slots = ceiling.targets_of_demos(tiny_light_dataset, marked)
+    with Dataset(tiny_light_dataset) as ds:
+        truth = [json.loads(ds.group(n).attrs["scenario"])["target"] for n in ds.names()]
+    assert [marked[i] for i in slots] == truth
+    readings = torch.arange(24, dtype=torch.float32).reshape(2, 12)
+    second = ceiling.target_everywhere(readings, 1)
+    assert second[0].tolist() == [6, 7, 8, 9, 10, 11] * 2
+    assert second[1].tolist() == [18, 19, 20, 21, 22, 23] * 2
+    assert ceiling.target_everywhere(readings[0], 0).tolist() == [0, 1, 2, 3, 4, 5] * 2
+
+
 def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"
     assert reproduce.check_recipe(out, {"epochs": 150}) is None  # recorded
