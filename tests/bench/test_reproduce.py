@@ -11,6 +11,16 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# The recipe's keys beside the epochs that the current preset and collection record.
+CURRENT_KEYS = {
+    "chunk": 4,
+    "pooled": True,
+    "precise_norm": True,
+    "explicit_from_keypoints": True,
+    "success_tail": {"stack": 5},
+}
+
+
 def test_a_step_runs_once_and_is_skipped_when_its_output_exists(reproduce, tmp_path: Path) -> None:
     steps = reproduce.Steps(tmp_path / "out", dry_run=False)
     result = tmp_path / "r.eval.json"
@@ -182,13 +192,7 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
         reproduce.main(["--out", str(with_play), "--phase1-play-frames", "0", "--dry-run"])
     assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
     before_play = tmp_path / "before-play"  # a folder trained before phase 1 saw play
-    keys = {
-        "chunk": 4,
-        "pooled": True,
-        "precise_norm": True,
-        "explicit_from_keypoints": True,
-        "success_tail": {"stack": 5},
-    }
+    keys = dict(CURRENT_KEYS)
     reproduce.check_recipe(before_play, {"epochs": 100, **keys})
     with pytest.raises(SystemExit) as exc:
         reproduce.main(["--out", str(before_play), "--tasks", "pick", "--dry-run"])
@@ -244,13 +248,7 @@ def test_a_folder_made_when_the_preset_trained_50_epochs_resumes_only_at_50(
     """Folders recorded "epochs": null for the preset's default, which was 50 then: they
     resume with --epochs 50 and are refused at the preset's 100 (no mixed schedules)."""
     old = tmp_path / "old"
-    keys = {
-        "chunk": 4,
-        "pooled": True,
-        "precise_norm": True,
-        "explicit_from_keypoints": True,
-        "success_tail": {"stack": 5},
-    }
+    keys = dict(CURRENT_KEYS)
     reproduce.check_recipe(old, {"epochs": None, **keys})
     args = ["--out", str(old), "--tasks", "pick", "--seeds", "0", "--methods", "bc", "--dry-run"]
     with pytest.raises(SystemExit) as exc:
