@@ -50,6 +50,7 @@ LOW_M = 0.06  # grasp point height under which a light policy is going for a but
 MAX_STEPS = 200  # 20 s at 10 Hz, the runtime's episode limit
 OUTCOMES = ("target", "other", "elsewhere", "never")
 TASKS = ("light", "stack")
+NEAR_M = 0.05  # m: a decisive moment within this of an object is at it (--near's default)
 
 
 def other_object(marked: tuple[str, ...], target: str) -> str:
@@ -152,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=500000, help="first scenario seed")
     p.add_argument(
-        "--near", type=float, default=0.05, help="m within which a point is at an object"
+        "--near", type=float, default=NEAR_M, help="m within which a point is at an object"
     )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)

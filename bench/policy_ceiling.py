@@ -38,7 +38,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scripts
 
-from outcomes import LOW_M, OUTCOMES, classify, other_object
+from outcomes import LOW_M, NEAR_M, OUTCOMES, classify, other_object
 
 from civil.runtime.controller import Gripper
 from civil.sim_robot.annotate import marker_readings, visible
@@ -121,9 +121,6 @@ class Moment:
     @property
     def to_target_m(self) -> float:
         return np.nan if self.point is None else float(np.linalg.norm(self.point - self.target[:2]))
-
-
-NEAR_M = 0.05  # outcomes.py's default: within this of an object, the moment is at it
 
 
 def summarise_moments(split: str, moments: list[Moment]) -> dict[str, float]:

@@ -239,9 +239,7 @@ def run_episode(
     actions: list[np.ndarray] = []
     success = False
     tail = None  # steps still to record once the task has succeeded
-    for _ in range(max_steps + tail_steps):
-        if tail is None and len(actions) == max_steps:
-            break
+    while tail is not None or len(actions) < max_steps:
         u = expert.act() if expert is not None else np.asarray(controller(obs), np.float32)
         rows["state"].append(obs.state)
         rows["static_image"].append(obs.static)
