@@ -29,7 +29,7 @@ import torch
 from civil.trainer.config import preset
 from civil.trainer.data import make_batch
 from civil.trainer.model import CivilModel
-from civil.trainer.train import Phase1, _autocast
+from civil.trainer.train import Phase1, _autocast, native_bf16
 
 
 def synthetic_batch(history: int, windows: int, chunk: int) -> tuple[np.ndarray, int]:
@@ -112,10 +112,19 @@ def main() -> None:
         help="also the fast preset in bf16 with these chunk sizes (civil-train --chunk; "
         "default 16, the preset's before the seventh round)",
     )
+    p.add_argument(
+        "--presets",
+        nargs="+",
+        choices=("fast", "paper"),
+        default=["fast", "paper"],
+        help="which presets to time (default both)",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    native = native_bf16()
+    print(f"native bfloat16 on this CPU: {'yes' if native else 'no (emulated)'}")
     results: dict[str, dict[str, float]] = {}
-    for name in ("fast", "paper"):
+    for name in args.presets:
         for bf16 in (True, False):
             key = f"{name} {'bf16+channels_last' if bf16 else 'float32'}"
             results[key] = throughput(
@@ -129,19 +138,19 @@ def main() -> None:
         print(
             f"{k:<32}{v['samples_per_s']:>12.1f}{v['frames_per_s']:>12.1f}{v['step_s_median']:>12.3f}"
         )
-    for name in ("fast", "paper"):
+    for name in args.presets:
         ratio = (
             results[f"{name} bf16+channels_last"]["samples_per_s"]
             / results[f"{name} float32"]["samples_per_s"]
         )
         print(f"{name}: bf16 is {ratio:.2f}x float32")
-    for chunk in args.chunk:
+    for chunk in args.chunk if "fast" in args.presets else []:
         ratio = (
             results["fast bf16+channels_last"]["step_s_median"]
             / results[f"fast bf16+channels_last chunk {chunk}"]["step_s_median"]
         )
         print(f"fast bf16: a step with chunks of {chunk} runs at {ratio:.2f}x the preset's speed")
-    out: dict = {"throughput": results}
+    out: dict = {"native_bf16": native, "throughput": results}
     if args.full:
         if args.data is None:
             p.error("--full needs --data")

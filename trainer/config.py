@@ -183,7 +183,9 @@ class TrainConfig:
     weight_decay: float = 1e-4
     val_fraction: float = 0.1
     seed: int = 0
-    bf16: bool = True  # bfloat16 autocast on the CPU, channels_last convolutions
+    # bfloat16 autocast and channels_last convolutions where the CPU has native bfloat16
+    # (AVX-512, AMX); float32 where it would be emulated, at a fifteenth of the speed.
+    bf16: bool = True
     shift_px: int = 2  # random-shift augmentation of the camera images, px (phase 1 and 2)
     threads: int = 0  # torch threads (0: leave torch's default)
     # The policy reads phi_explicit without shaping it: L_policy's gradient stops at the

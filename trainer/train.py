@@ -28,7 +28,7 @@ import logging
 import os
 import time
 from collections.abc import Callable
-from dataclasses import astuple, dataclass, field
+from dataclasses import astuple, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -133,6 +133,13 @@ def _paired_images(
 
 def _autocast(enabled: bool) -> contextlib.AbstractContextManager:
     return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
+
+
+def native_bf16() -> bool:
+    """Whether oneDNN computes bfloat16 on this CPU in hardware (AVX-512 or AMX on x86, the
+    BF16 extension on ARM). Without it bfloat16 is emulated: a convolution's forward and
+    backward pass took 15x as long as in float32 on a 2-core AVX2 CPU (docs/RESULTS.md)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 # ---------------------------------------------------------------- losses as modules (for DDP)
@@ -461,12 +468,13 @@ def train(
     rng = np.random.default_rng([config.seed, rank])
     if config.threads:
         torch.set_num_threads(config.threads)
+    if config.bf16 and not native_bf16():
+        log.info("this CPU has no native bfloat16 (AVX-512, AMX): training in float32")
+        config = replace(config, bf16=False)  # and the checkpoint says so
     frames = load_frames(data_path, config.demos, config.play)
     meta = frames.meta
     cfg = config.model
     if cfg.marker_dim != meta.marker_dim:
-        from dataclasses import replace  # noqa: PLC0415
-
         cfg = replace(cfg, marker_dim=meta.marker_dim)
         config = replace(config, model=cfg)
     sw = config.switches

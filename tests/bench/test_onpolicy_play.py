@@ -61,8 +61,9 @@ def trained_without_rollouts(rollout_data: Path, tmp_path_factory) -> Path:
     from civil.trainer.cli import main
 
     first = tmp_path_factory.mktemp("trained") / "civil.pt"
-    argv = [str(rollout_data), "--method", "civil", "--demos", "6", "--play", "2"]
-    assert main([*argv, "--epochs", "1", "--phase2-epochs", "1", *COMMON, "--out", str(first)]) == 0
+    argv = [str(rollout_data), "--method", "civil", "--demos", "6", "--play", "2", "--epochs", "1"]
+    lean = ["--phase2-epochs", "1", "--no-precise-norm", "--phase1-play-frames", "0"]
+    assert main([*argv, *lean, *COMMON, "--out", str(first)]) == 0
     return first
 
 

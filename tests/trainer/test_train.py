@@ -26,7 +26,7 @@ from civil.trainer.checkpoint import (
 )
 from civil.trainer.config import TrainConfig, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
-from civil.trainer.train import train
+from civil.trainer.train import native_bf16, train
 
 
 def tiny(
@@ -131,7 +131,9 @@ def test_checkpoint_round_trip_and_refusals(tiny_pick_dataset: Path, tmp_path: P
     path = tmp_path / "model.pt"
     save_checkpoint(path, result.model, result.config, result.meta, result.history)
     ck = load_checkpoint(path)
-    assert ck.config == cfg and ck.meta["method"] == "implicit" and len(ck.sha256) == 64
+    # bfloat16 only where the CPU has it natively; the checkpoint records what was used
+    assert ck.config == result.config == replace(cfg, bf16=native_bf16())
+    assert ck.meta["method"] == "implicit" and len(ck.sha256) == 64
     static = torch.randint(0, 255, (2, 200, 200, 3), dtype=torch.uint8)
     ego = torch.randint(0, 255, (2, 84, 84, 3), dtype=torch.uint8)
     with torch.no_grad():
@@ -551,7 +553,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     data = str(tiny_pick_dataset)
     common = ["--no-progress", "--threads", "1"]
     # --phase2-from takes these from the checkpoint; the first model has no pooled features
-    fresh = [*common, "--no-precise-norm", "--no-pooled"]
+    fresh = [*common, "--no-precise-norm", "--no-pooled", "--phase1-play-frames", "0"]
     r = _civil_train(data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh)
     assert r.returncode == 0, r.stderr[-2000:]
     r = _civil_train(
