@@ -462,12 +462,26 @@ def train(
     phase 1 is taken from it as it stands and only the causal encoders are trained anew:
     a different phase 2 on the same f_psi and policy, in minutes instead of an hour.
     """
+    threads = torch.get_num_threads()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    try:
+        return _train(data_path, config, progress, init_weights, phase1_from)
+    finally:
+        torch.set_num_threads(threads)  # the caller's, as it was
+
+
+def _train(
+    data_path: Path,
+    config: TrainConfig,
+    progress: Callable[[str, int, int, dict[str, float]], None] | None,
+    init_weights: dict[str, torch.Tensor] | None,
+    phase1_from: Checkpoint | None,
+) -> TrainResult:
     t0 = time.perf_counter()
     rank, world = _dist()
     torch.manual_seed(config.seed)
     rng = np.random.default_rng([config.seed, rank])
-    if config.threads:
-        torch.set_num_threads(config.threads)
     if config.bf16 and not native_bf16():
         log.info("this CPU has no native bfloat16 (AVX-512, AMX): training in float32")
         config = replace(config, bf16=False)  # and the checkpoint says so

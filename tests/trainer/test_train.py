@@ -126,8 +126,10 @@ def test_training_is_deterministic_with_a_seed(tiny_pick_dataset: Path) -> None:
 
 
 def test_checkpoint_round_trip_and_refusals(tiny_pick_dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny("implicit", epochs=1, phase2=1)
+    cfg = replace(tiny("implicit", epochs=1, phase2=1), threads=1)
+    threads = torch.get_num_threads()
     result = train(tiny_pick_dataset, cfg)
+    assert torch.get_num_threads() == threads  # the caller's thread count is given back
     path = tmp_path / "model.pt"
     save_checkpoint(path, result.model, result.config, result.meta, result.history)
     ck = load_checkpoint(path)
@@ -547,16 +549,17 @@ def _civil_train(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
-    tiny_pick_dataset: Path, tmp_path: Path
+    tiny_pick_dataset: Path, tmp_path: Path, capsys
 ) -> None:
+    from civil.trainer.cli import main  # in-process: the subprocess is test_civil_train_cli's
+
     first, again = tmp_path / "first.pt", tmp_path / "again.pt"
     data = str(tiny_pick_dataset)
-    common = ["--no-progress", "--threads", "1"]
+    common = ["--no-progress"]
     # --phase2-from takes these from the checkpoint; the first model has no pooled features
     fresh = [*common, "--no-precise-norm", "--no-pooled", "--phase1-play-frames", "0"]
-    r = _civil_train(data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh)
-    assert r.returncode == 0, r.stderr[-2000:]
-    r = _civil_train(
+    assert main([data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh]) == 0
+    argv = [
         data,
         "--phase2-from",
         str(first),
@@ -571,8 +574,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
         "--out",
         str(again),
         *common,
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
+    ]
+    assert main(argv) == 0
     a, b = load_checkpoint(first), load_checkpoint(again)
     assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 2
     assert b.config.phase2_policy_weight == 0.5 and b.config.phase2_select == "features"
@@ -592,10 +595,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     assert b.history["val_action_mse"][:2] == a.history["val_action_mse"][:2]
     # What --phase2-from cannot do, each a one-line error.
     bc = tmp_path / "bc.pt"
-    assert (
-        _civil_train(data, "--method", "bc", "--out", str(bc), "--epochs", "1", *fresh).returncode
-        == 0
-    )
+    assert main([data, "--method", "bc", "--out", str(bc), "--epochs", "1", *fresh]) == 0
+    capsys.readouterr()
     for extra, message in (
         (["--phase2-from", str(first), "--epochs", "5"], "--epochs cannot change it"),
         (["--phase2-from", str(first), "--seed", "4"], "trained with --seed 0"),
@@ -603,8 +604,9 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
         (["--phase2-from", str(bc)], "method bc has no phase 2"),
         (["--phase2-from", str(tmp_path / "none.pt")], "no such file"),
     ):
-        r = _civil_train(data, "--out", str(tmp_path / "x.pt"), *extra, *common)
-        assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+        assert main([data, "--out", str(tmp_path / "x.pt"), *extra, *common]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "x.pt").exists()
 
 
