@@ -46,7 +46,7 @@ from civil.sim_robot.dataset import Dataset
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import BLOCK, sample_scenario
 from civil.sim_robot.world import static_camera_pose
-from civil.trainer.config import ACTION_SPACES, preset
+from civil.trainer.config import ACTION_SPACES, READOUTS, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
 from civil.trainer.model import CivilModel
 
@@ -165,6 +165,13 @@ def main(argv: list[str] | None = None) -> int:
         help="light, stack: every marker slot reads the target's, so there is no choice "
         "left to make (what the choice costs the policy)",
     )
+    p.add_argument("--marker-tokens", action="store_true", help="one explicit token per marker")
+    p.add_argument(
+        "--readout",
+        choices=READOUTS,
+        default="mean",
+        help="what the action network reads: the mean of the last step's tokens, or a query token",
+    )
     p.add_argument("--episodes", type=int, default=10, help="per split (train, test)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
@@ -187,7 +194,13 @@ def main(argv: list[str] | None = None) -> int:
         grasp_point=not args.no_grasp_point,
         action_space=args.action_space,
     ).model
-    cfg = replace(cfg, marker_dim=frames.meta.marker_dim, relative_markers=args.relative_markers)
+    cfg = replace(
+        cfg,
+        marker_dim=frames.meta.marker_dim,
+        relative_markers=args.relative_markers,
+        marker_tokens=args.marker_tokens,
+        readout=args.readout,
+    )
     train_eps, val_eps = split_episodes(len(frames.episodes), 0.1, args.seed)
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=False)
@@ -293,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
         "action_space": cfg.action_space,
         "relative_markers": cfg.relative_markers,
         "target_only": args.target_only,
+        "marker_tokens": cfg.marker_tokens,
+        "readout": cfg.readout,
         "episodes_per_split": args.episodes,
         **fit,
         **results,

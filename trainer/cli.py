@@ -28,6 +28,7 @@ from civil.trainer.config import (
     METHODS,
     PHASE2_SELECTIONS,
     PRESETS,
+    READOUTS,
     TrainConfig,
     preset,
 )
@@ -136,6 +137,18 @@ def build_parser() -> argparse.ArgumentParser:
         "in a head of their own (default: the preset's, yes; no: one head for both kinds)",
     )
     p.add_argument(
+        "--marker-tokens",
+        action=argparse.BooleanOptionalAction,
+        help="whether each marked object gets an explicit token of its own (default: the "
+        "preset's, no: one token for all of them)",
+    )
+    p.add_argument(
+        "--readout",
+        choices=READOUTS,
+        help="what the action network reads: the mean of the last step's tokens, or a query "
+        "token of its own (default: the preset's, mean)",
+    )
+    p.add_argument(
         "--first-window-weight",
         type=float,
         help="weight in L_policy of each demonstration's first window, where only the "
@@ -224,6 +237,10 @@ def main(argv: list[str] | None = None) -> int:
             overrides["pooled"] = args.pooled
         if args.explicit_from_keypoints is not None:
             overrides["explicit_from_keypoints"] = args.explicit_from_keypoints
+        if args.marker_tokens is not None:
+            overrides["marker_tokens"] = args.marker_tokens
+        if args.readout is not None:
+            overrides["readout"] = args.readout
         if args.phase2_select is not None:
             overrides["phase2_select"] = args.phase2_select
         if args.phase1_play_frames is not None:

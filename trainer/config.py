@@ -14,6 +14,7 @@ METHODS = ("civil", "bc", "explicit", "implicit")
 ENCODERS = ("small_cnn", "resnet18")
 PRESETS = ("fast", "paper")
 ACTION_SPACES = ("joint", "cartesian")
+READOUTS = ("mean", "query")
 CAUSAL_LOSSES = ("mse", "standardised")
 PHASE2_SELECTIONS = ("action", "features")
 
@@ -87,6 +88,13 @@ class ModelConfig:
     # The explicit token also sees each marked object's position relative to the grasp
     # point, in the robot's frame (through the static camera's pose).
     relative_markers: bool = True
+    # One explicit token per marked object (its reading and relative position, one shared
+    # embedding) instead of one token for all of them.
+    marker_tokens: bool = False
+    # What the action network reads: the mean of the last step's tokens, or a learned query
+    # token of its own per step, which attends to the others like any token. With a token
+    # per marker the query can attend to the one the light names.
+    readout: str = "mean"
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -113,9 +121,12 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.action_space must be one of {ACTION_SPACES}, got {self.action_space!r}"
             )
-        if self.relative_markers and self.marker_dim % 6:
+        if self.readout not in READOUTS:
+            raise ValueError(f"ModelConfig.readout must be one of {READOUTS}, got {self.readout!r}")
+        if (self.relative_markers or self.marker_tokens) and self.marker_dim % 6:
             raise ValueError(
-                f"ModelConfig.relative_markers needs 6 numbers per marker, marker_dim is {self.marker_dim}"
+                f"ModelConfig.relative_markers and marker_tokens need 6 numbers per marker, "
+                f"marker_dim is {self.marker_dim}"
             )
         if self.history < 0:
             raise ValueError(f"ModelConfig.history must be >= 0, got {self.history}")
@@ -135,8 +146,18 @@ class ModelConfig:
         return self.state_dim + (3 if self.grasp_point else 0)
 
     @property
-    def explicit_token_dim(self) -> int:
+    def explicit_input_dim(self) -> int:
+        """The policy's explicit input per step: phi_explicit, then the relative positions."""
         return self.marker_dim + (3 * self.markers if self.relative_markers else 0)
+
+    @property
+    def explicit_token_dim(self) -> int:
+        """What one explicit token embeds: all of the explicit input, or one marker's."""
+        return self.explicit_input_dim // self.explicit_tokens
+
+    @property
+    def explicit_tokens(self) -> int:
+        return self.markers if self.marker_tokens else 1
 
     @property
     def policy_out_dim(self) -> int:

@@ -256,21 +256,30 @@ class Policy(nn.Module):
 
     Inputs are normalised; the output is normalised too: the action (7 joint velocities,
     gripper) or, in the cartesian action space, the grasp point's twist and the gripper.
+    Each step has a state token, one explicit token (or one per marker), a static implicit
+    and an ego token, and with the query read-out a query token last.
     """
 
-    TOKENS = 4  # state, explicit, static implicit, ego
+    TOKENS = 4  # per step with one explicit token and the mean read-out
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         d = cfg.token_dim
         self.window = cfg.window
+        self.markers = cfg.markers
+        self.marker_tokens = cfg.marker_tokens
+        self.relative = cfg.relative_markers
+        self.query = cfg.readout == "query"
+        self.tokens = self.TOKENS - 1 + cfg.explicit_tokens + int(self.query)  # per step
         self.embed_state = nn.Linear(cfg.state_token_dim, d)
         self.embed_explicit = nn.Linear(cfg.explicit_token_dim, d)
         self.embed_static = nn.Linear(cfg.static_implicit_dim, d)
         self.embed_ego = nn.Linear(cfg.ego_dim, d)
-        self.token_type = nn.Parameter(torch.zeros(self.TOKENS, d))
+        self.token_type = nn.Parameter(torch.zeros(self.tokens, d))
+        if self.tokens > self.TOKENS:  # tokens of one embedding, and the query: tell apart
+            nn.init.normal_(self.token_type, std=0.02)
         self.register_buffer("time_code", sinusoidal(cfg.window, d), persistent=False)
-        steps = torch.arange(cfg.window).repeat_interleave(self.TOKENS)  # timestep of each token
+        steps = torch.arange(cfg.window).repeat_interleave(self.tokens)  # timestep of each token
         blocked = steps[None, :] > steps[:, None]  # a token sees its own step and earlier ones
         self.register_buffer(
             "mask",
@@ -284,25 +293,40 @@ class Policy(nn.Module):
             nn.Linear(d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.policy_out_dim)
         )
 
+    def per_marker(self, explicit: torch.Tensor) -> torch.Tensor:
+        """The explicit input (B, T, 6m [+ 3m relative]) -> (B, T, tokens, *): all of it in
+        one token, or one row per marker (its 6 numbers, then its relative position)."""
+        if not self.marker_tokens:
+            return explicit[:, :, None]
+        b, t, _ = explicit.shape
+        m = self.markers
+        rows = explicit[..., : 6 * m].reshape(b, t, m, 6)
+        if self.relative:
+            rows = torch.cat([rows, explicit[..., 6 * m :].reshape(b, t, m, 3)], dim=-1)
+        return rows
+
     def forward(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
         b, t, _ = state.shape  # (B, T, *)
-        tokens = torch.stack(
-            [
-                self.embed_state(state),
-                self.embed_explicit(explicit),
-                self.embed_static(static),
-                self.embed_ego(ego),
-            ],
-            dim=2,
-        )  # (B, T, N, D)
+        parts = [
+            self.embed_state(state)[:, :, None],
+            self.embed_explicit(self.per_marker(explicit)),
+            self.embed_static(static)[:, :, None],
+            self.embed_ego(ego)[:, :, None],
+        ]
+        if self.query:  # its content is its type alone
+            parts.append(state.new_zeros(b, t, 1, self.token_type.shape[1]))
+        tokens = torch.cat(parts, dim=2)  # (B, T, N, D)
         tokens = tokens + self.token_type + self.time_code[:t, None, :]
-        x = tokens.reshape(b, t * self.TOKENS, -1)  # (B, T*N, D)
-        mask = self.mask[: t * self.TOKENS, : t * self.TOKENS]
+        n = self.tokens
+        x = tokens.reshape(b, t * n, -1)  # (B, T*N, D)
+        mask = self.mask[: t * n, : t * n]
         for block in self.blocks:
             x = block(x, mask)
-        last = self.ln(x[:, -self.TOKENS :, :]).mean(dim=1)  # the action token of step t: (B, D)
+        if self.query:
+            return self.action(self.ln(x[:, -1, :]))  # step t's query token
+        last = self.ln(x[:, -n:, :]).mean(dim=1)  # the action token of step t: (B, D)
         return self.action(last)
 
 

@@ -68,6 +68,18 @@ def test_parity_within_tolerance(tmp_path: Path, method: str, encoder: str) -> N
     assert action.shape == (1, 8)
 
 
+def test_a_token_per_marker_and_the_query_read_out_export_with_parity(tmp_path: Path) -> None:
+    cfg = preset("fast", "civil", marker_dim=12, marker_tokens=True, readout="query")
+    torch.manual_seed(0)
+    model = CivilModel(cfg.model, with_causal=True)
+    meta = {**META, "marker_dim": 12, "marked": ["blue block", "pink block"]}
+    save_checkpoint(tmp_path / "model.pt", model.eval(), cfg, meta, {"epoch": []})
+    report = export(tmp_path / "model.pt", tmp_path / "out")
+    assert max(report.parity_max_abs.values()) <= PARITY_TOLERANCE
+    meta_out, _ = verify(tmp_path / "out")
+    assert meta_out.graphs["policy"].inputs[1].shape == (1, 5, 12)
+
+
 @pytest.fixture
 def exported(tmp_path: Path) -> Path:
     ck = make_checkpoint(tmp_path / "model.pt", "civil", "small_cnn")

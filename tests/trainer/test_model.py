@@ -41,13 +41,21 @@ def test_shapes_for_every_method_and_encoder(method: str, encoder: str) -> None:
     assert action.shape == (2, 8)
 
 
-def test_policy_is_block_causal_in_time() -> None:
-    cfg = ModelConfig()
+STRUCTURES = {
+    "one explicit token": {},
+    "a token per marker, query": {"marker_dim": 12, "marker_tokens": True, "readout": "query"},
+    "query": {"marker_dim": 12, "readout": "query"},
+}
+
+
+@pytest.mark.parametrize("structure", STRUCTURES)
+def test_policy_is_block_causal_in_time(structure: str) -> None:
+    cfg = ModelConfig(**STRUCTURES[structure])
     policy = Policy(cfg).eval()
     t = cfg.window
     dims = (
         policy.embed_state.in_features,
-        policy.embed_explicit.in_features,
+        cfg.explicit_input_dim,
         cfg.static_implicit_dim,
         cfg.ego_dim,
     )
@@ -58,9 +66,41 @@ def test_policy_is_block_causal_in_time() -> None:
     changed[0][:, 0] += 1.0
     assert not torch.allclose(policy(*changed), out)
     # ...and the mask lets step 0's tokens see only step 0.
-    steps = torch.arange(t).repeat_interleave(Policy.TOKENS)
+    steps = torch.arange(t).repeat_interleave(policy.tokens)
     allowed = torch.isfinite(policy.mask)
     assert torch.equal(allowed, steps[None, :] <= steps[:, None])
+
+
+def test_marker_tokens_share_one_embedding_and_differ_by_type() -> None:
+    """Swapping two markers' readings and their token types leaves the action as it was:
+    each marker is a token of its own, told apart only by its type."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(marker_dim=12, marker_tokens=True, readout="query")
+    policy = Policy(cfg).eval()
+    assert policy.tokens == 6 and policy.embed_explicit.in_features == 6 + 3
+    t = cfg.window
+    state = torch.randn(2, t, cfg.state_token_dim)
+    explicit = torch.randn(2, t, cfg.explicit_input_dim)
+    static, ego = torch.randn(2, t, cfg.static_implicit_dim), torch.randn(2, t, cfg.ego_dim)
+    out = policy(state, explicit, static, ego)
+    swapped = torch.cat(
+        [explicit[..., 6:12], explicit[..., :6], explicit[..., 15:18], explicit[..., 12:15]], -1
+    )
+    assert not torch.allclose(policy(state, swapped, static, ego), out, atol=1e-4)
+    with torch.no_grad():
+        policy.token_type[[1, 2]] = policy.token_type[[2, 1]].clone()
+    torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
+
+
+def test_policy_structures_are_checked() -> None:
+    with pytest.raises(ValueError, match="readout must be one of"):
+        ModelConfig(readout="max")
+    with pytest.raises(ValueError, match="6 numbers per marker"):
+        ModelConfig(marker_dim=8, relative_markers=False, marker_tokens=True)
+    old = ModelConfig().to_dict()
+    for key in ("marker_tokens", "readout"):  # a checkpoint from before them
+        del old[key]
+    assert ModelConfig.from_dict(old) == ModelConfig()
 
 
 def test_grasp_point_is_the_simulated_frankas() -> None:

@@ -194,6 +194,9 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             "--no-explicit-from-keypoints",
             "--phase1-play-frames",
             "5",
+            "--marker-tokens",
+            "--readout",
+            "query",
             "--no-progress",
         ],
         capture_output=True,
@@ -206,6 +209,8 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     assert ck.config.phase1_play_frames == 5
     assert ck.config.model.explicit_from_keypoints is False  # the one head for both kinds
     assert preset("fast", "explicit").model.explicit_from_keypoints is True
+    assert ck.config.model.marker_tokens and ck.config.model.readout == "query"
+    assert ck.model.policy.tokens == 5  # one marker's token, and the query
     assert sorted(ck.meta["train_episodes"] + ck.meta["val_episodes"]) == [0, 1, 2, 3]
     assert ck.meta["play_episodes"] == 2  # the file holds 2
     bad = subprocess.run(
