@@ -43,7 +43,7 @@ from civil.runtime.controller import Gripper
 from civil.runtime.policy import PolicyRunner
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.env import SimEnv
-from civil.sim_robot.tasks import TOY_ON_RGBA, sample_scenario
+from civil.sim_robot.tasks import BLOCK, TOY_ON_RGBA, sample_scenario
 from civil.sim_robot.world import static_camera_pose
 
 LOW_M = 0.06  # grasp point height under which a light policy is going for a button
@@ -69,19 +69,64 @@ def classify(point: np.ndarray | None, target: np.ndarray, other: np.ndarray, ne
     return "target" if d_target <= d_other else "other"
 
 
+class Moment:
+    """An episode's decisive moment: where the hand pressed lowest (light) or the red block
+    was at the first release (stack), against the target and the other marked object."""
+
+    def __init__(self, env: SimEnv, scenario, near: float = NEAR_M) -> None:
+        self.env, self.task, self.near = env, scenario.task, near
+        self.names = (scenario.target, other_object(scenario.marked, scenario.target))
+        self.target, self.other = (env.world.object_pose(n)[0] for n in self.names)
+        self.point: np.ndarray | None = None
+        self.height = np.nan  # m, stack: the red block above its place on the target
+        self._lowest = np.inf
+
+    def watch(self, was_closed: bool, closed: bool) -> None:
+        """Called each step before the action, with the gripper before and after it."""
+        if self.task == "light":
+            hand = self.env.world.grasp_pose()[0]
+            if hand[2] < LOW_M and hand[2] < self._lowest:
+                self._lowest, self.point = float(hand[2]), np.asarray(hand[:2])
+        elif was_closed and not closed and self.point is None:
+            red = self.env.world.object_pose("red block")[0]
+            self.point = np.asarray(red[:2])
+            self.height = float(red[2] - (self.target[2] + BLOCK))
+
+    @property
+    def outcome(self) -> str:
+        return classify(self.point, self.target[:2], self.other[:2], self.near)
+
+    @property
+    def to_target_m(self) -> float:
+        return self._to(self.target)
+
+    @property
+    def to_other_m(self) -> float:
+        return self._to(self.other)
+
+    @property
+    def chose(self) -> str:
+        """The nearer of the two objects at the moment ('' if there was none)."""
+        if self.point is None:
+            return ""
+        return self.names[0] if self.to_target_m <= self.to_other_m else self.names[1]
+
+    def _to(self, pose) -> float:
+        return np.nan if self.point is None else float(np.linalg.norm(self.point - pose[:2]))
+
+
 def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: float) -> dict:
     task = runner.meta.task
     scenario = sample_scenario(task, split, seed)
     obs = env.reset(scenario)
     runner.reset()
     world = env.world
-    other = other_object(scenario.marked, scenario.target)
-    xy = {n: np.asarray(world.object_pose(n)[0][:2]) for n in (scenario.target, other)}
+    moment = Moment(env, scenario, near)
     marked_ids = [world.objects[n] for n in scenario.marked]
     camera = static_camera_pose()
     supervised = runner.meta.method in ("civil", "explicit")
     errors: list[list[float]] = [[] for _ in scenario.marked]
-    point, lowest, gripper = None, np.inf, Gripper(bool(scenario.in_gripper))
+    gripper = Gripper(bool(scenario.in_gripper))
     for _ in range(MAX_STEPS):
         static = runner.encode_static(obs.static)
         if supervised:
@@ -96,18 +141,11 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
         a = runner.act()
         was = gripper.closed
         closed = gripper.update(float(a[7]))
-        hand = world.grasp_pose()[0]
-        if task == "light" and hand[2] < LOW_M and hand[2] < lowest:
-            lowest, point = float(hand[2]), np.asarray(hand[:2])
-        if task == "stack" and was and not closed and point is None:
-            point = np.asarray(world.object_pose("red block")[0][:2])
+        moment.watch(was, closed)
         env.step(np.append(a[:7], float(closed)))
         obs = env.observe()
         if env.success() or env.failed:
             break
-    dist = {
-        k: float(np.linalg.norm(point - v)) if point is not None else np.nan for k, v in xy.items()
-    }
     toy = next(o for o in scenario.scene.objects if o.name == "toy block")
     toy_says_on = tuple(toy.rgba) == TOY_ON_RGBA
     return {
@@ -115,12 +153,13 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
         "seen": scenario.seen,
         "light_on": scenario.light_on,
         "success": bool(env.success()),
-        "outcome": classify(point, xy[scenario.target], xy[other], near),
-        "chose": "" if point is None else min(dist, key=dist.get),
+        "outcome": moment.outcome,
+        "chose": moment.chose,
         "toy_contradicts": toy_says_on != scenario.light_on,
         "target": scenario.target,
-        "to_target_m": dist[scenario.target],
-        "to_other_m": dist[other],
+        "to_target_m": moment.to_target_m,
+        "to_other_m": moment.to_other_m,
+        "release_height_m": moment.height,  # stack: above its place on the target
         "marker_error_m": [float(np.median(e)) if e else np.nan for e in errors],
     }
 

@@ -38,13 +38,13 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scripts
 
-from outcomes import LOW_M, NEAR_M, OUTCOMES, classify, other_object
+from outcomes import OUTCOMES, Moment
 
 from civil.runtime.controller import Gripper
 from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.dataset import Dataset
 from civil.sim_robot.env import SimEnv
-from civil.sim_robot.tasks import BLOCK, sample_scenario
+from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, READOUTS, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
@@ -88,39 +88,6 @@ def light_of_demos(path: Path) -> list[float]:
             1.0 if json.loads(ds.group(n).attrs["scenario"])["light_on"] else -1.0
             for n in ds.names()
         ]
-
-
-class Moment:
-    """An episode's decisive moment on light or stack (``bench/outcomes.py``'s): where the
-    hand pressed lowest (light) or the red block was at the first release (stack)."""
-
-    def __init__(self, env: SimEnv, scenario) -> None:
-        self.env, self.task = env, scenario.task
-        other = other_object(scenario.marked, scenario.target)
-        poses = {n: env.world.object_pose(n)[0] for n in (scenario.target, other)}
-        self.target, self.other = poses[scenario.target], poses[other]
-        self.point: np.ndarray | None = None
-        self.height = np.nan  # m, stack: the red block above its place on the target
-        self._lowest = np.inf
-
-    def watch(self, was_closed: bool, closed: bool) -> None:
-        """Called each step before the action, with the gripper before and after it."""
-        if self.task == "light":
-            hand = self.env.world.grasp_pose()[0]
-            if hand[2] < LOW_M and hand[2] < self._lowest:
-                self._lowest, self.point = float(hand[2]), np.asarray(hand[:2])
-        elif was_closed and not closed and self.point is None:
-            red = self.env.world.object_pose("red block")[0]
-            self.point = np.asarray(red[:2])
-            self.height = float(red[2] - (self.target[2] + BLOCK))
-
-    @property
-    def outcome(self) -> str:
-        return classify(self.point, self.target[:2], self.other[:2], NEAR_M)
-
-    @property
-    def to_target_m(self) -> float:
-        return np.nan if self.point is None else float(np.linalg.norm(self.point - self.target[:2]))
 
 
 def summarise_moments(split: str, moments: list[Moment]) -> dict[str, float]:

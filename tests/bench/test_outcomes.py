@@ -28,6 +28,34 @@ def test_the_decisive_point_goes_to_the_nearer_object_within_reach(outcomes) -> 
         assert other != sc.target and {other, sc.target} == set(sc.marked)
 
 
+def test_the_moment_is_the_first_release_or_the_lowest_press(outcomes) -> None:
+    from civil.sim_robot.env import SimEnv
+    from civil.sim_robot.tasks import BLOCK, sample_scenario
+
+    env = SimEnv(render=False)
+    try:
+        stack = sample_scenario("stack", "test", 0)
+        env.reset(stack)
+        m = outcomes.Moment(env, stack)
+        m.watch(True, True)  # still held: no moment yet
+        assert m.point is None and m.outcome == "never" and m.chose == ""
+        red = env.world.object_pose("red block")[0]
+        m.watch(True, False)  # the release, where the red block is now
+        m.watch(True, False)  # a later one does not move it
+        np.testing.assert_allclose(m.point, red[:2])
+        assert m.height == pytest.approx(red[2] - (m.target[2] + BLOCK))
+        d = [np.linalg.norm(np.asarray(red[:2]) - p[:2]) for p in (m.target, m.other)]
+        assert (m.to_target_m, m.to_other_m) == pytest.approx(d)
+        assert m.chose == (stack.target if d[0] <= d[1] else m.names[1])
+        light = sample_scenario("light", "test", 0)
+        env.reset(light)
+        m = outcomes.Moment(env, light)
+        m.watch(False, False)  # the hand starts high above the table: no press
+        assert m.point is None and np.isnan(m.to_target_m)
+    finally:
+        env.close()
+
+
 def _row(target: str, chose: str, torn: bool, success: bool = False) -> dict:
     return {
         "success": success,
