@@ -78,7 +78,7 @@ def throughput(
     for i in range(steps + 1):
         t0 = time.perf_counter()
         with _autocast(bf16):
-            lp, le = phase1(s, e, batch, frames)
+            lp, le, _ = phase1(s, e, batch, frames)
         loss = lp + le
         opt.zero_grad(set_to_none=True)
         loss.backward()

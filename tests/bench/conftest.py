@@ -38,6 +38,11 @@ def reproduce() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
+def bench_train() -> ModuleType:
+    return load_bench("bench_train")
+
+
+@pytest.fixture(scope="module")
 def ceiling() -> ModuleType:
     return load_bench("policy_ceiling")
 
