@@ -4,6 +4,8 @@ ground-truth positions as its explicit features.
 
     python bench/policy_ceiling.py DATA.hdf5 [--epochs 100] [--no-grasp-point]
                                    [--history 4] [--episodes 10] [--json]
+                                   [--marker-tokens] [--readout mean|query]
+                                   [--first-window-weight W] [--target-only]
 
 What it answers: with perfect features, how often does the policy succeed? Whatever the
 encoders do, a CIVIL policy cannot do better than this, so it separates "the encoders do
@@ -34,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scripts
 
@@ -47,8 +48,9 @@ from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, READOUTS, preset
-from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
+from civil.trainer.data import Normalisation, first_frames, load_frames, split_episodes, windows
 from civil.trainer.model import CivilModel
+from civil.trainer.train import first_weighted
 
 
 def positions_only(markers: torch.Tensor) -> torch.Tensor:
@@ -139,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         default="mean",
         help="what the action network reads: the mean of the last step's tokens, or a query token",
     )
+    p.add_argument(
+        "--first-window-weight",
+        type=float,
+        default=1.0,
+        help="weight in the loss of each demonstration's first window, as civil-train's",
+    )
     p.add_argument("--episodes", type=int, default=10, help="per split (train, test)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
@@ -175,18 +183,20 @@ def main(argv: list[str] | None = None) -> int:
     markers = positions_only(
         carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
     )
+    first = torch.from_numpy(first_frames(frames))
     implicit = torch.zeros(len(frames.state), cfg.static_implicit_dim)
     if task != "pick":
         for (start, length), on in zip(frames.episodes, light_of_demos(args.data), strict=True):
             implicit[start : start + length, 0] = on
 
-    def loss(rows: np.ndarray) -> torch.Tensor:
+    def loss(rows: np.ndarray, first_weight: float = 1.0) -> torch.Tensor:
         r = torch.from_numpy(rows)
         zeros = torch.zeros(*rows.shape, cfg.static_implicit_dim)
         pred = model.policy_forward(frames.state[r], markers[r], implicit[r], zeros)
         last = torch.from_numpy(rows[:, -1])
         target = model.policy_target(frames.state[last], frames.actions[last])
-        return F.mse_loss(pred, target)
+        per_window = ((pred - target) ** 2).mean(dim=1)
+        return first_weighted(per_window, first[last], first_weight)
 
     opt = torch.optim.AdamW(model.policy.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, args.epochs // 3), gamma=0.5)
@@ -198,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         model.train()
         for b in np.array_split(rng.permutation(len(train_rows)), max(1, len(train_rows) // 128)):
             opt.zero_grad(set_to_none=True)
-            loss(train_rows[b]).backward()
+            loss(train_rows[b], args.first_window_weight).backward()
             opt.step()
         sched.step()
     model.eval()
@@ -275,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         "target_only": args.target_only,
         "marker_tokens": cfg.marker_tokens,
         "readout": cfg.readout,
+        "first_window_weight": args.first_window_weight,
         "episodes_per_split": args.episodes,
         **fit,
         **results,
