@@ -205,7 +205,7 @@ class TrainConfig:
     val_fraction: float = 0.1
     seed: int = 0
     # bfloat16 autocast and channels_last convolutions where the CPU has native bfloat16
-    # (AVX-512, AMX); float32 where it would be emulated, at a fifteenth of the speed.
+    # (AVX-512, AMX); float32 where it would be emulated: a fast step at a ninth of the speed.
     bf16: bool = True
     shift_px: int = 2  # random-shift augmentation of the camera images, px (phase 1 and 2)
     threads: int = 0  # torch threads (0: leave torch's default)
