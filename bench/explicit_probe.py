@@ -52,9 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--batch", choices=("random", "chunked"), default="random")
     p.add_argument("--demos", type=int, default=40)
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1; 0: torch's choice)"
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     frames = load_frames(args.data, args.demos, 0)

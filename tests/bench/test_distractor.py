@@ -143,7 +143,7 @@ def test_feature_error_reports_both_encoders_per_split(
 def test_explicit_probe_fits_the_training_markers(
     explicit_probe, tiny_pick_dataset: Path, capsys
 ) -> None:
-    argv = [str(tiny_pick_dataset), "--steps", "40", "--demos", "6", "--json"]
+    argv = [str(tiny_pick_dataset), "--steps", "40", "--demos", "6", "--threads", "0", "--json"]
     assert explicit_probe.main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["batch"] == "random" and len(out["train_r2"]) == 6
