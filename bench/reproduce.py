@@ -33,7 +33,8 @@ Reproductions side by side may share a (task, seed): the collection of a seed's 
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
-stopped. It prints one line per step, and at the end (or with ``--report-only``, from
+stopped, and a training cut short goes on from its last finished epoch (``civil-train
+--resume``). It prints one line per step, and at the end (or with ``--report-only``, from
 whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
 ``table.md`` and ``figure.png`` under ``--out``.
 """
@@ -233,6 +234,7 @@ def one_run(
             "--out",
             str(ckpt),
             "--no-progress",
+            "--resume",  # an interrupted training goes on from its last epoch
             *([] if epochs is None else ["--epochs", str(epochs)]),
             *([] if threads is None else ["--threads", str(threads)]),
             *(

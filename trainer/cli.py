@@ -9,6 +9,12 @@
 ``--phase2-from`` keeps a trained model's phase 1 (f_psi and the policy) and trains its
 causal encoders anew, with the recipe of the checkpoint but for the phase-2 options given.
 
+After every epoch the training writes its state to ``OUT.state`` (weights, optimiser,
+schedule, best epoch, history, random generators) and removes it once ``OUT`` is
+written. ``--resume`` goes on from a state an interrupted run of the same command left
+(and starts afresh if there is none); without it an existing state is refused rather
+than overwritten.
+
 Under ``torchrun --nproc_per_node N -m civil.trainer ...`` it trains with
 DistributedDataParallel and rank 0 writes the checkpoint.
 """
@@ -44,6 +50,7 @@ PHASE2_OPTIONS = (
     "no_bf16",
     "seed",
     "play",
+    "resume",
 )
 
 
@@ -176,6 +183,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="torch threads (default: torch's choice)")
     p.add_argument("--no-bf16", action="store_true", help="train in float32")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on from OUT.state, the state an interrupted training of this command left "
+        "(starts afresh if there is none)",
+    )
     return p
 
 
@@ -190,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         save_checkpoint,
     )
     from civil.trainer.plot import plot_history  # noqa: PLC0415
+    from civil.trainer.state import state_path  # noqa: PLC0415
     from civil.trainer.train import TrainingError, init_distributed, train  # noqa: PLC0415
 
     try:
@@ -265,14 +279,33 @@ def main(argv: list[str] | None = None) -> int:
                 raise TrainingError(f"--init-weights {args.init_weights}: not a state_dict")
         distributed = init_distributed()
         rank = torch.distributed.get_rank() if distributed else 0
+        state = None if distributed else state_path(args.out)
+        if distributed and args.resume:
+            raise ValueError(
+                "--resume: a training state is kept for one process, not under torchrun"
+            )
+        if state is not None and state.exists() and not args.resume:
+            raise ValueError(
+                f"{state}: an interrupted training's state; --resume goes on from it, "
+                "or delete it to start afresh"
+            )
+        if state is not None and state.exists():
+            print(f"civil-train: going on from {state}", file=sys.stderr)
         progress = None if args.no_progress or rank != 0 else _progress_bar()
         result = train(
-            args.data, config, progress=progress, init_weights=init, phase1_from=phase1_from
+            args.data,
+            config,
+            progress=progress,
+            init_weights=init,
+            phase1_from=phase1_from,
+            state=state,
         )
         if progress is not None:
             progress.close()
         if rank == 0:
             save_checkpoint(args.out, result.model, result.config, result.meta, result.history)
+            if state is not None:
+                state.unlink(missing_ok=True)  # the checkpoint has it all now
             plot_history(
                 result.history,
                 args.out.with_suffix(".png"),
@@ -350,7 +383,8 @@ class _progress_bar:  # noqa: N801 (a callable object used like a function)
         if phase != self._phase:
             if self._bar is not None:
                 self._bar.close()
-            self._bar = self._tqdm(total=total, desc=phase, unit="epoch")
+            # a resumed training's first epoch here need not be 0
+            self._bar = self._tqdm(total=total, initial=epoch, desc=phase, unit="epoch")
             self._phase = phase
         self._bar.update(1)
         self._bar.set_postfix({k: f"{v:.4f}" for k, v in losses.items()})

@@ -53,6 +53,7 @@ from civil.trainer.data import (
     windows,
 )
 from civil.trainer.model import CivilModel, Encoders
+from civil.trainer.state import TrainingState, load_state, save_state
 
 if TYPE_CHECKING:
     from civil.trainer.checkpoint import Checkpoint
@@ -80,6 +81,10 @@ class History:
     val_causal: list[float] = field(default_factory=list)
     val_select: list[float] = field(default_factory=list)  # what the phase chose its epoch by
     seconds: list[float] = field(default_factory=list)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, list[float]]) -> History:
+        return cls(**{k: list(d.get(k, [])) for k in cls.__dataclass_fields__})
 
     def add(self, **row: float) -> None:
         for k, v in row.items():
@@ -455,18 +460,23 @@ def train(
     progress: Callable[[str, int, int, dict[str, float]], None] | None = None,
     init_weights: dict[str, torch.Tensor] | None = None,
     phase1_from: Checkpoint | None = None,
+    state: Path | None = None,
 ) -> TrainResult:
     """Train a model from a dataset; returns the best model by validation objective.
 
     With ``phase1_from`` (a checkpoint of a method with phase 2, trained on this dataset)
     phase 1 is taken from it as it stands and only the causal encoders are trained anew:
     a different phase 2 on the same f_psi and policy, in minutes instead of an hour.
+
+    With ``state`` the training writes its state there after every epoch
+    (``civil.trainer.state``) and, if a state is there already, goes on from it: it must
+    be of this config (but for ``threads``) and these data. One process only.
     """
     threads = torch.get_num_threads()
     if config.threads:
         torch.set_num_threads(config.threads)
     try:
-        return _train(data_path, config, progress, init_weights, phase1_from)
+        return _train(data_path, config, progress, init_weights, phase1_from, state)
     finally:
         torch.set_num_threads(threads)  # the caller's, as it was
 
@@ -477,9 +487,12 @@ def _train(
     progress: Callable[[str, int, int, dict[str, float]], None] | None,
     init_weights: dict[str, torch.Tensor] | None,
     phase1_from: Checkpoint | None,
+    state: Path | None,
 ) -> TrainResult:
     t0 = time.perf_counter()
     rank, world = _dist()
+    if state is not None and world > 1:
+        raise TrainingError("a training state is kept for one process, not under torchrun")
     torch.manual_seed(config.seed)
     rng = np.random.default_rng([config.seed, rank])
     if config.bf16 and not native_bf16():
@@ -494,9 +507,17 @@ def _train(
     sw = config.switches
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
     history = History()
+    data_id = _data_id(frames, train_eps, val_eps)
+    resumed = _resumed(state, config, data_id)
+    if resumed is not None:
+        history = History.from_dict(resumed.history)
+        rng.bit_generator.state = resumed.rng
+        t0 -= resumed.seconds
     run = _Run(frames, train_eps, val_eps, config, rng, history, progress, t0)
-    if phase1_from is not None:
-        model = _phase1_of(phase1_from, config, meta.task, train_eps, history)
+    run.state, run.data_id, run.resumed = state, data_id, resumed
+    if phase1_from is not None:  # a resumed state's history holds phase 1's rows already
+        rows = history if resumed is None else History()
+        model = _phase1_of(phase1_from, config, meta.task, train_eps, rows)
     else:
         model = CivilModel(cfg, with_causal=sw.phase2)
         Normalisation.fit(frames, train_eps).load_into(model)
@@ -504,6 +525,9 @@ def _train(
             _load_torchvision(model, init_weights)
         if config.bf16:
             model = model.to(memory_format=torch.channels_last)
+    if resumed is not None and resumed.phase == 2:
+        model.load_state_dict(resumed.model)  # phase 1 was done
+    elif phase1_from is None:
         _phase1(model, run)
     if sw.phase2 and config.phase2_epochs > 0:
         _phase2(model, run)
@@ -533,6 +557,40 @@ def _train(
     )
 
 
+def _data_id(frames: Frames, train_eps: list[int], val_eps: list[int]) -> dict[str, Any]:
+    """What a training state must have been trained on to be continued on ``frames``."""
+    return {
+        "task": frames.meta.task,
+        "episodes": [list(e) for e in frames.episodes],
+        "play": [list(e) for e in frames.play],
+        "train_episodes": list(train_eps),
+        "val_episodes": list(val_eps),
+        "state_sum": float(frames.state.double().sum()),
+    }
+
+
+def _resumed(
+    path: Path | None, config: TrainConfig, data_id: dict[str, Any]
+) -> TrainingState | None:
+    """The state at ``path`` to go on from (None: none there), refused unless it is of
+    ``config`` and these data."""
+    if path is None or not Path(path).exists():
+        return None
+    s = load_state(path)
+    if replace(s.config, threads=config.threads) != config:
+        raise TrainingError(
+            f"{path}: the training state is of another recipe than this command's; "
+            "give the same options or delete it"
+        )
+    if s.data != data_id:
+        raise TrainingError(
+            f"{path}: the training state was trained on other data or another split; "
+            "delete it to train on these"
+        )
+    log.info("going on from %s: phase %d, epoch %d done", path, s.phase, s.epoch)
+    return s
+
+
 @dataclass
 class _Run:
     """What both phases of one training share."""
@@ -545,6 +603,58 @@ class _Run:
     history: History
     progress: Callable[[str, int, int, dict[str, float]], None] | None
     t0: float
+    state: Path | None = None  # where the state is written after every epoch
+    data_id: dict[str, Any] = field(default_factory=dict)
+    resumed: TrainingState | None = None  # the state this training went on from
+
+    def resume(
+        self,
+        phase: int,
+        model: CivilModel,
+        opt: torch.optim.Optimizer,
+        sched: torch.optim.lr_scheduler.LRScheduler,
+        best: tuple[float, dict],
+    ) -> tuple[int, tuple[float, dict]]:
+        """The first epoch of ``phase`` to train and the best so far; a resumed state of
+        this phase is loaded into the model, the optimiser and the schedule."""
+        s = self.resumed
+        if s is None or s.phase != phase:
+            return 0, best
+        model.load_state_dict(s.model)
+        opt.load_state_dict(s.optimizer)
+        sched.load_state_dict(s.scheduler)
+        torch.set_rng_state(s.torch_rng)
+        return s.epoch + 1, (s.best_score, s.best)
+
+    def save(
+        self,
+        phase: int,
+        epoch: int,
+        model: CivilModel,
+        opt: torch.optim.Optimizer,
+        sched: torch.optim.lr_scheduler.LRScheduler,
+        best: tuple[float, dict],
+    ) -> None:
+        if self.state is None:
+            return
+        save_state(
+            self.state,
+            TrainingState(
+                phase=phase,
+                epoch=epoch,
+                config=self.config,
+                data=self.data_id,
+                model=model.state_dict(),
+                optimizer=opt.state_dict(),
+                scheduler=sched.state_dict(),
+                best_score=best[0],
+                best=best[1],
+                history=self.history.as_dict(),
+                rng=self.rng.bit_generator.state,
+                torch_rng=torch.get_rng_state(),
+                seconds=time.perf_counter() - self.t0,
+            ),
+        )
 
     def validation(
         self,
@@ -588,12 +698,15 @@ class _Run:
         epoch: int,
         val: Validation,
         shown: dict[str, float],
+        opt: torch.optim.Optimizer,
+        sched: torch.optim.lr_scheduler.LRScheduler,
         val_causal: float = float("nan"),
         select: float | None = None,
         **losses: float,
     ) -> tuple[float, dict]:
-        """Record an epoch, report it, and return the best (score, state_dict) so far: the
-        score is ``select`` where given, else the validation objective."""
+        """Record an epoch, write the training state, report it, and return the best
+        (score, state_dict) so far: the score is ``select`` where given, else the
+        validation objective."""
         first = 0 if phase == 1 else self.config.epochs
         score = val.objective if select is None else select
         self.history.add(
@@ -609,6 +722,7 @@ class _Run:
         )
         if score < best[0]:
             best = (score, copy.deepcopy(model.state_dict()))
+        self.save(phase, epoch, model, opt, sched, best)
         if self.progress:
             total = self.config.epochs if phase == 1 else self.config.phase2_epochs
             self.progress(f"phase {phase}", epoch, total, {**shown, "val": val.action_mse})
@@ -678,7 +792,8 @@ def _phase1(model: CivilModel, run: _Run) -> None:
     if n_play:  # precise BatchNorm reads what the encoders train on: play too
         trained_on = np.concatenate([trained_on, play])
     norm_frames = run.norm_sample(trained_on)
-    for epoch in range(run.config.epochs):
+    start, best = run.resume(1, model, opt, sched, best)
+    for epoch in range(start, run.config.epochs):
         model.train()
         batches = _shard(
             chunked_batches(
@@ -722,6 +837,8 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             epoch,
             val,
             {"policy": sums[0], "explicit": sums[1]},
+            opt,
+            sched,
             train_policy=_mean_across_ranks(float(sums[0])),
             train_explicit=_mean_across_ranks(float(sums[1])),
             train_causal=float("nan"),
@@ -761,7 +878,8 @@ def _phase2(model: CivilModel, run: _Run) -> None:
     best = (float("inf"), copy.deepcopy(model.state_dict()))
     norm_frames = run.norm_sample(pool)
     val_frames = episode_frames(run.frames.episodes, run.val_eps)
-    for epoch in range(run.config.phase2_epochs):
+    start, best = run.resume(2, model, opt, sched, best)
+    for epoch in range(start, run.config.phase2_epochs):
         model.train()
         model.encoders.eval()
         model.policy.eval()  # frozen; L_match compares its outputs without dropout
@@ -825,6 +943,8 @@ def _phase2(model: CivilModel, run: _Run) -> None:
             epoch,
             val,
             {"causal": sums[0], "explicit": sums[1], "match": sums[2]},
+            opt,
+            sched,
             val_causal=val_causal,
             select=val_causal if run.config.phase2_select == "features" else None,
             train_policy=float("nan"),

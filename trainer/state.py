@@ -1,0 +1,122 @@
+"""The training state: what a training writes after every epoch, so that an interrupted
+one goes on where it stopped (``civil-train --resume``).
+
+A fast training on a 2-core CPU takes hours; a state is written atomically next to the
+checkpoint (``model.pt.state``) after each epoch of either phase and removed once the
+checkpoint is written. It holds the weights, the optimiser and the learning-rate
+schedule, the best epoch so far, the history and the random generators, so a resumed
+training takes the very steps the uninterrupted one would have taken. Like the
+checkpoint it loads with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from civil.trainer.config import TrainConfig
+
+STATE_FORMAT = "civil-training-state"
+STATE_VERSION = 1
+
+
+class StateError(ValueError):
+    """A training state that cannot be continued."""
+
+
+@dataclass
+class TrainingState:
+    phase: int  # 1 or 2
+    epoch: int  # the last finished epoch of ``phase``
+    config: TrainConfig  # as trained (bf16 and marker_dim settled)
+    data: dict[str, Any]  # what identifies the training data and its split
+    model: dict[str, torch.Tensor]  # the weights after ``epoch``
+    optimizer: dict[str, Any]
+    scheduler: dict[str, Any]
+    best_score: float
+    best: dict[str, torch.Tensor]  # the weights of the phase's best epoch so far
+    history: dict[str, list[float]]
+    rng: dict[str, Any]  # the numpy generator's bit-generator state
+    torch_rng: torch.Tensor
+    seconds: float  # training time up to here
+
+
+def state_path(checkpoint: Path) -> Path:
+    """Where the training that writes ``checkpoint`` keeps its state."""
+    checkpoint = Path(checkpoint)
+    return checkpoint.with_name(checkpoint.name + ".state")
+
+
+def _cpu(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous().clone() for k, v in d.items()}
+
+
+def save_state(path: Path, s: TrainingState) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": STATE_FORMAT,
+        "format_version": STATE_VERSION,
+        "phase": s.phase,
+        "epoch": s.epoch,
+        "config_json": json.dumps(s.config.to_dict()),
+        "data_json": json.dumps(s.data),
+        "model": _cpu(s.model),
+        "optimizer": s.optimizer,
+        "scheduler": s.scheduler,
+        "best_score": s.best_score,
+        "best": _cpu(s.best),
+        "history_json": json.dumps(s.history),
+        "rng_json": json.dumps(s.rng),
+        "torch_rng": s.torch_rng.clone(),
+        "seconds": s.seconds,
+    }
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+
+
+def load_state(path: Path) -> TrainingState:
+    path = Path(path)
+    if not path.is_file():
+        raise StateError(f"{path}: no such training state")
+    if not zipfile.is_zipfile(path):
+        raise StateError(f"{path}: not a training state (not a zip archive)")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise StateError(f"{path}: needs pickled code to load; refusing") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise StateError(f"{path}: not a training state ({first})") from None
+    if not isinstance(blob, dict) or blob.get("format") != STATE_FORMAT:
+        raise StateError(f"{path}: not a civil training state")
+    if blob.get("format_version") != STATE_VERSION:
+        raise StateError(
+            f"{path}: training state format {blob.get('format_version')!r}, "
+            f"this version reads {STATE_VERSION}"
+        )
+    try:
+        return TrainingState(
+            phase=int(blob["phase"]),
+            epoch=int(blob["epoch"]),
+            config=TrainConfig.from_dict(json.loads(blob["config_json"])),
+            data=json.loads(blob["data_json"]),
+            model=blob["model"],
+            optimizer=blob["optimizer"],
+            scheduler=blob["scheduler"],
+            best_score=float(blob["best_score"]),
+            best=blob["best"],
+            history=json.loads(blob["history_json"]),
+            rng=json.loads(blob["rng_json"]),
+            torch_rng=blob["torch_rng"],
+            seconds=float(blob["seconds"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StateError(f"{path}: damaged training state ({str(exc).splitlines()[0]})") from None
