@@ -173,18 +173,18 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, epochs=150) is None
     log = (out / "reproduce.log").read_text()
     assert "would run civil-train" in log and "--demos 40 --seed 0" in log
-    assert log.rstrip().endswith("--epochs 150")
+    assert log.rstrip().endswith("--resume --epochs 150")  # an interrupted training goes on
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, threads=1) is None
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --threads 1") and "--epochs" not in last
+    assert last.endswith("--no-progress --resume --threads 1") and "--epochs" not in last
     assert (
         reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, first_window_weight=10.0) is None
     )
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --first-window-weight 10.0")
+    assert last.endswith("--no-progress --resume --first-window-weight 10.0")
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, phase1_play_frames=24) is None
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --phase1-play-frames 24")
+    assert last.endswith("--no-progress --resume --phase1-play-frames 24")
     with_play = tmp_path / "with-play"  # the preset's play frames, recorded
     assert reproduce.main(["--out", str(with_play), "--tasks", "pick", "--dry-run"]) == 0
     assert json.loads((with_play / "recipe.json").read_text())["phase1_play_frames"] == 24

@@ -40,19 +40,19 @@ def _same_history(a: dict, b: dict) -> None:
 def test_a_resumed_training_takes_the_steps_of_an_uninterrupted_one(
     tiny_pick_dataset: Path, tmp_path: Path
 ) -> None:
-    cfg = replace(tiny("civil", epochs=3, phase2=2), bf16=False)
+    cfg = replace(tiny("civil", epochs=2, phase2=2), bf16=False, demos=4, play=1)
     whole = train(tiny_pick_dataset, cfg)
     state = tmp_path / "model.pt.state"
-    with pytest.raises(_Stop):  # stopped after phase 1's second epoch
-        train(tiny_pick_dataset, cfg, progress=_stop_after(1, 1), state=state)
+    with pytest.raises(_Stop):  # stopped after phase 1's first epoch
+        train(tiny_pick_dataset, cfg, progress=_stop_after(1, 0), state=state)
     s = load_state(state)
-    assert (s.phase, s.epoch, s.history["epoch"]) == (1, 1, [0, 1])
+    assert (s.phase, s.epoch, s.history["epoch"]) == (1, 0, [0])
     with pytest.raises(_Stop):  # went on, and stopped again after phase 2's first epoch
         train(tiny_pick_dataset, cfg, progress=_stop_after(2, 0), state=state)
     assert (load_state(state).phase, load_state(state).epoch) == (2, 0)
     resumed = train(tiny_pick_dataset, cfg, state=state)
     _same_history(resumed.history, whole.history)
-    assert resumed.history["phase"] == [1, 1, 1, 2, 2]
+    assert resumed.history["phase"] == [1, 1, 2, 2]
     a, b = whole.model.state_dict(), resumed.model.state_dict()
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -63,7 +63,7 @@ def test_a_resumed_training_takes_the_steps_of_an_uninterrupted_one(
 def test_a_state_of_another_recipe_or_damaged_is_refused(
     tiny_pick_dataset: Path, tmp_path: Path
 ) -> None:
-    cfg = replace(tiny("bc", epochs=2), bf16=False)
+    cfg = replace(tiny("bc", epochs=2), bf16=False, demos=4, play=1)
     state = tmp_path / "bc.pt.state"
     with pytest.raises(_Stop):
         train(tiny_pick_dataset, cfg, progress=_stop_after(1, 0), state=state)
