@@ -26,6 +26,7 @@ from civil.trainer.checkpoint import (
 )
 from civil.trainer.config import TrainConfig, preset
 from civil.trainer.data import Normalisation, load_frames, split_episodes, windows
+from civil.trainer.model import CivilModel
 from civil.trainer.train import native_bf16, train
 
 
@@ -264,7 +265,6 @@ def test_detach_explicit_keeps_the_policy_loss_off_the_explicit_features(
     tiny_pick_dataset: Path, detach: bool
 ) -> None:
     from civil.trainer.data import chunked_batches
-    from civil.trainer.model import CivilModel
     from civil.trainer.train import Phase1
 
     cfg = tiny("civil")
@@ -563,6 +563,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     common = ["--no-progress"]
     # --phase2-from takes these from the checkpoint; the first model has no pooled features
     fresh = [*common, "--no-precise-norm", "--no-pooled", "--phase1-play-frames", "0"]
+    fresh += ["--demos", "4"]
     assert main([data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh]) == 0
     argv = [
         data,
@@ -599,8 +600,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     assert b.history["phase"] == [1, 1, 2, 2]
     assert b.history["val_action_mse"][:2] == a.history["val_action_mse"][:2]
     # What --phase2-from cannot do, each a one-line error.
-    bc = tmp_path / "bc.pt"
-    assert main([data, "--method", "bc", "--out", str(bc), "--epochs", "1", *fresh]) == 0
+    bc, bc_cfg = tmp_path / "bc.pt", preset("fast", "bc")  # untrained: refused by its method
+    save_checkpoint(bc, CivilModel(bc_cfg.model, with_causal=False), bc_cfg, {}, {})
     capsys.readouterr()
     for extra, message in (
         (["--phase2-from", str(first), "--epochs", "5"], "--epochs cannot change it"),
