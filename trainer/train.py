@@ -513,8 +513,9 @@ def _train(
         history = History.from_dict(resumed.history)
         rng.bit_generator.state = resumed.rng
         t0 -= resumed.seconds
-    run = _Run(frames, train_eps, val_eps, config, rng, history, progress, t0)
-    run.state, run.data_id, run.resumed = state, data_id, resumed
+    run = _Run(
+        frames, train_eps, val_eps, config, rng, history, progress, t0, state, data_id, resumed
+    )
     if phase1_from is not None:  # a resumed state's history holds phase 1's rows already
         rows = history if resumed is None else History()
         model = _phase1_of(phase1_from, config, meta.task, train_eps, rows)
