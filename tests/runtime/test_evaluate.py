@@ -7,9 +7,14 @@ import subprocess
 from pathlib import Path
 
 import cv2
+import pytest
 
 from civil.sim_robot.tasks import sample_scenario
 from tests.runtime.test_run import last_json, run_module
+
+# The simulated Franka renders its cameras and the runtime keeps its policy rate in real
+# time: README's test command runs these alone, after the rest have run on both cores.
+pytestmark = pytest.mark.realtime
 
 
 def civil_eval(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:

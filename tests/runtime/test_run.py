@@ -24,6 +24,10 @@ from civil.runtime.telemetry import TelemetrySettings
 from civil.runtime.transport import Latest, open_client_session
 from tests.conftest import DriverProcess, start_driver
 
+# The simulated Franka renders its cameras and the runtime keeps its policy rate in real
+# time: README's test command runs these alone, after the rest have run on both cores.
+pytestmark = pytest.mark.realtime
+
 
 def run_module(module: str, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run(

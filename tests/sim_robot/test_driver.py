@@ -21,6 +21,10 @@ from civil.runtime.transport import Latest
 from civil.sim_robot.scene import ObjectSpec, Scene
 from tests.conftest import DriverProcess, reset, start_driver
 
+# The simulated Franka renders its cameras and the runtime keeps its policy rate in real
+# time: README's test command runs these alone, after the rest have run on both cores.
+pytestmark = pytest.mark.realtime
+
 
 class Recorder:
     """Every message received on a key, with local receipt times."""
