@@ -10,7 +10,8 @@ block (on) or the pink one (off). Per episode it records the decisive moment:
 
 - light: the lowest the fingertip went (grasp point below 6 cm), and how far it was then,
   horizontally, from the target button and from the other one (a press counts within
-  3.5 cm and 4.5 cm high);
+  3.5 cm and 4.5 cm high); an episode whose press counted before the grasp point went
+  that low, where the hand ended;
 - stack: the first time the gripper opened, and how far the red block was then,
   horizontally, from the target block and from the other one (a stack counts within 3 cm).
 
@@ -92,6 +93,13 @@ class Moment:
             self.point = np.asarray(red[:2])
             self.height = float(red[2] - (self.target[2] + BLOCK))
 
+    def end(self, success: bool) -> None:
+        """Called once the episode has ended. A light press can count while the grasp point
+        is still above ``LOW_M``; such a successful episode's moment is where the hand
+        ended, on the button it pressed, not "never"."""
+        if self.task == "light" and success and self.point is None:
+            self.point = np.asarray(self.env.world.grasp_pose()[0][:2])
+
     @property
     def outcome(self) -> str:
         return classify(self.point, self.target[:2], self.other[:2], self.near)
@@ -146,6 +154,7 @@ def rollout(env: SimEnv, runner: PolicyRunner, split: str, seed: int, near: floa
         obs = env.observe()
         if env.success() or env.failed:
             break
+    moment.end(bool(env.success()))
     toy = next(o for o in scenario.scene.objects if o.name == "toy block")
     toy_says_on = tuple(toy.rgba) == TOY_ON_RGBA
     return {

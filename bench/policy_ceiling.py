@@ -262,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                         break
                 outcomes.append((scenario.seen, bool(env.success())))
                 if moment is not None:
+                    moment.end(bool(env.success()))
                     moments.append(moment)
             results[f"{split}_success_rate"] = sum(ok for _, ok in outcomes) / args.episodes
             for name, seen in (("seen", True), ("unseen", False)):

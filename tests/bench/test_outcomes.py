@@ -52,6 +52,11 @@ def test_the_moment_is_the_first_release_or_the_lowest_press(outcomes) -> None:
         m = outcomes.Moment(env, light)
         m.watch(False, False)  # the hand starts high above the table: no press
         assert m.point is None and np.isnan(m.to_target_m)
+        m.end(success=False)  # nor after an episode that failed
+        assert m.point is None and m.outcome == "never"
+        m.end(success=True)  # a press that counted above LOW_M: where the hand is
+        np.testing.assert_allclose(m.point, env.world.grasp_pose()[0][:2])
+        assert m.outcome != "never"
     finally:
         env.close()
 

@@ -284,7 +284,7 @@ def test_explicit_features_regress_the_markers() -> None:
     model.marker_std.copy_(train_b.std(0).clamp_min(1e-3))
     opt = torch.optim.Adam(model.encoders.static.parameters(), lr=2e-3)
     ego = _images(64, 48, 48)
-    for _ in range(40):  # held-out error 0.1 after 10 steps, 0.006 after 40
+    for _ in range(25):  # held-out error 0.1 after 10 steps, 0.014 after 25
         idx = torch.from_numpy(rng.integers(0, 256, 64))
         ex, _, _ = model.encoders(train_x[idx], ego)
         loss = explicit_loss(model, ex, train_b[idx])
@@ -326,7 +326,7 @@ def test_causal_encoder_converges_to_the_masked_features() -> None:
         return sum(torch.nn.functional.mse_loss(g, t) for g, t in zip(got, target, strict=True))
 
     start = loss().item()
-    for _ in range(30):  # 0.07 of the start after 10 steps, 0.007 after 30
+    for _ in range(20):  # 0.07 of the start after 10 steps, 0.017 after 20
         value = loss()
         opt.zero_grad()
         value.backward()

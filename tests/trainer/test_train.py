@@ -564,7 +564,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     # --phase2-from takes these from the checkpoint; the first model has no pooled features
     fresh = [*common, "--no-precise-norm", "--no-pooled", "--phase1-play-frames", "0"]
     fresh += ["--demos", "4"]
-    assert main([data, "--out", str(first), "--epochs", "2", "--phase2-epochs", "1", *fresh]) == 0
+    assert main([data, "--out", str(first), "--epochs", "1", "--phase2-epochs", "0", *fresh]) == 0
     argv = [
         data,
         "--phase2-from",
@@ -588,7 +588,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     assert a.config.phase2_select == "action"
     assert a.config.model.pooled is False and b.config.model.pooled is False
     match = b.history["train_policy_match"]
-    assert np.isnan(match[:2]).all() and np.isfinite(match[2:]).all() and min(match[2:]) > 0
+    assert np.isnan(match[:1]).all() and np.isfinite(match[1:]).all() and min(match[1:]) > 0
     assert (
         b.config.epochs == a.config.epochs and b.meta["train_episodes"] == a.meta["train_episodes"]
     )
@@ -596,9 +596,9 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     kept = [k for k in sa if not k.startswith("causal.")]
     assert kept and all(torch.equal(sa[k], sb[k]) for k in kept)  # f_psi, policy, statistics
     assert any(not torch.equal(sa[k], sb[k]) for k in sa if k.startswith("causal."))
-    # The phase-1 rows of the history are the first model's; phase 2 is new, 2 epochs.
-    assert b.history["phase"] == [1, 1, 2, 2]
-    assert b.history["val_action_mse"][:2] == a.history["val_action_mse"][:2]
+    # The phase-1 row of the history is the first model's; phase 2 is new, 2 epochs.
+    assert a.history["phase"] == [1] and b.history["phase"] == [1, 2, 2]
+    assert b.history["val_action_mse"][:1] == a.history["val_action_mse"]
     # What --phase2-from cannot do, each a one-line error.
     bc, bc_cfg = tmp_path / "bc.pt", preset("fast", "bc")  # untrained: refused by its method
     save_checkpoint(bc, CivilModel(bc_cfg.model, with_causal=False), bc_cfg, {}, {})
