@@ -47,42 +47,60 @@ def save_checkpoint(
         raise CheckpointError(
             f"{path}: the config does not describe the model (save the config it was trained with)"
         )
+    write_atomic(
+        path,
+        {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+            "config_json": json.dumps(config.to_dict()),
+            "meta_json": json.dumps(meta),
+            "history_json": json.dumps(history),
+        },
+    )
+
+
+def write_atomic(path: Path, blob: dict[str, Any]) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then renamed over it: a reader
+    finds the old file or the new one, never a part."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    blob = {
-        "format": CHECKPOINT_FORMAT,
-        "format_version": CHECKPOINT_VERSION,
-        "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-        "config_json": json.dumps(config.to_dict()),
-        "meta_json": json.dumps(meta),
-        "history_json": json.dumps(history),
-    }
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(blob, tmp)
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path) -> Checkpoint:
+def read_weights_only(
+    path: Path, error: type[Exception], what: str, fmt: str, version: int
+) -> dict[str, Any]:
+    """``torch.load(weights_only=True)`` of a dict of format ``fmt`` at ``version``, every
+    way the file can fail as one line of ``error``; ``what`` names what it should be."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such file")
+        raise error(f"{path}: no such file")
     if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{path}: not a torch checkpoint (not a zip archive)")
+        raise error(f"{path}: not a {what} (not a zip archive)")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        raise CheckpointError(
-            f"{path}: needs pickled code to load; refusing (not a civil checkpoint)"
-        ) from None
+        raise error(f"{path}: needs pickled code to load; refusing (not a {what})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise CheckpointError(f"{path}: not a torch checkpoint ({first})") from None
-    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a civil checkpoint")
-    if blob.get("format_version") != CHECKPOINT_VERSION:
-        raise CheckpointError(
-            f"{path}: checkpoint format {blob.get('format_version')!r}, this version reads {CHECKPOINT_VERSION}"
+        raise error(f"{path}: not a {what} ({first})") from None
+    if not isinstance(blob, dict) or blob.get("format") != fmt:
+        raise error(f"{path}: not a {fmt.replace('-', ' ')}")
+    if blob.get("format_version") != version:
+        raise error(
+            f"{path}: {fmt} format {blob.get('format_version')!r}, this version reads {version}"
         )
+    return blob
+
+
+def load_checkpoint(path: Path) -> Checkpoint:
+    path = Path(path)
+    blob = read_weights_only(
+        path, CheckpointError, "torch checkpoint", CHECKPOINT_FORMAT, CHECKPOINT_VERSION
+    )
     try:
         config = TrainConfig.from_dict(json.loads(blob["config_json"]))
         meta = json.loads(blob["meta_json"])

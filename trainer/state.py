@@ -12,14 +12,13 @@ checkpoint it loads with ``torch.load(weights_only=True)``.
 from __future__ import annotations
 
 import json
-import pickle
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from civil.trainer.checkpoint import read_weights_only, write_atomic
 from civil.trainer.config import TrainConfig
 
 STATE_FORMAT = "civil-training-state"
@@ -58,8 +57,6 @@ def _cpu(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def save_state(path: Path, s: TrainingState) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     blob = {
         "format": STATE_FORMAT,
         "format_version": STATE_VERSION,
@@ -77,31 +74,11 @@ def save_state(path: Path, s: TrainingState) -> None:
         "torch_rng": s.torch_rng.clone(),
         "seconds": s.seconds,
     }
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(blob, tmp)
-    tmp.replace(path)
+    write_atomic(path, blob)
 
 
 def load_state(path: Path) -> TrainingState:
-    path = Path(path)
-    if not path.is_file():
-        raise StateError(f"{path}: no such training state")
-    if not zipfile.is_zipfile(path):
-        raise StateError(f"{path}: not a training state (not a zip archive)")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        raise StateError(f"{path}: needs pickled code to load; refusing") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise StateError(f"{path}: not a training state ({first})") from None
-    if not isinstance(blob, dict) or blob.get("format") != STATE_FORMAT:
-        raise StateError(f"{path}: not a civil training state")
-    if blob.get("format_version") != STATE_VERSION:
-        raise StateError(
-            f"{path}: training state format {blob.get('format_version')!r}, "
-            f"this version reads {STATE_VERSION}"
-        )
+    blob = read_weights_only(path, StateError, "training state", STATE_FORMAT, STATE_VERSION)
     try:
         return TrainingState(
             phase=int(blob["phase"]),

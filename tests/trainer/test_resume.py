@@ -81,6 +81,9 @@ def test_a_state_of_another_recipe_or_damaged_is_refused(
     with pytest.raises(StateError, match="not a training state") as err:
         train(tiny_pick_dataset, cfg, state=state)
     assert "\n" not in str(err.value)
+    torch.save({"format": "civil-checkpoint", "format_version": 3}, state)  # not a state
+    with pytest.raises(StateError, match="not a civil training state"):
+        train(tiny_pick_dataset, cfg, state=state)
 
 
 def test_civil_train_resume_goes_on_and_without_it_refuses_the_state(
