@@ -56,6 +56,7 @@ from pathlib import Path
 
 from civil.sim_robot.collect import SUCCESS_TAIL
 from civil.trainer.config import TrainConfig
+from civil.trainer.state import StateError, load_state, state_path
 
 METHODS = ("civil", "bc", "explicit", "implicit")
 TASKS = ("pick", "light", "stack")
@@ -94,7 +95,7 @@ class Steps:
         out.mkdir(parents=True, exist_ok=True)
         self.log = out / "reproduce.log"
 
-    def _say(self, text: str) -> None:
+    def say(self, text: str) -> None:
         line = f"[{time.perf_counter() - self.t0:7.0f} s] {text}"
         print(line, flush=True)
         with self.log.open("a") as f:
@@ -104,30 +105,43 @@ class Steps:
         """Run ``argv`` to make ``output`` (None: always run); False when it failed (the
         reason is logged)."""
         if output is not None and output.exists():
-            self._say(f"{what}: done before ({output})")
+            self.say(f"{what}: done before ({output})")
             return True
         if self.dry_run:
-            self._say(f"{what}: would run {' '.join(argv)}")
+            self.say(f"{what}: would run {' '.join(argv)}")
             return False
-        self._say(f"{what}: {' '.join(argv)}")
+        self.say(f"{what}: {' '.join(argv)}")
         tool = _tool(argv[0])
         if tool is None:
-            self._say(f"{what}: FAILED: {argv[0]} is not installed beside {sys.executable}")
+            self.say(f"{what}: FAILED: {argv[0]} is not installed beside {sys.executable}")
             return False
         t = time.perf_counter()
         proc = subprocess.run([tool, *argv[1:]], check=False, capture_output=True, text=True)
         if proc.returncode != 0:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
-            self._say(f"{what}: FAILED (exit {proc.returncode}): {tail[0]}")
+            self.say(f"{what}: FAILED (exit {proc.returncode}): {tail[0]}")
             return False
-        self._say(f"{what}: ok in {time.perf_counter() - t:.0f} s")
+        self.say(f"{what}: ok in {time.perf_counter() - t:.0f} s")
         if output is not None and output.suffix == ".json":
             lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
             if not lines:
-                self._say(f"{what}: FAILED: no JSON line in the output")
+                self.say(f"{what}: FAILED: no JSON line in the output")
                 return False
             _atomic_write(output, lines[-1] + "\n")
         return True
+
+
+def _interrupted(state: Path) -> str:
+    """How far the interrupted training whose state is ``state`` got."""
+    try:
+        s = load_state(state)
+    except StateError as exc:
+        return f"its state cannot be continued ({exc})"
+    total = s.config.epochs if s.phase == 1 else s.config.phase2_epochs
+    return (
+        f"interrupted after epoch {s.epoch + 1} of {total} of phase {s.phase} "
+        f"({s.seconds:.0f} s); goes on from there"
+    )
 
 
 def _tool(name: str) -> str | None:
@@ -217,6 +231,8 @@ def one_run(
         folder / run.method,
         folder / f"{run.method}.eval.json",
     )
+    if not ckpt.exists() and state_path(ckpt).exists():
+        steps.say(f"train {run.label()}: {_interrupted(state_path(ckpt))}")
     ok = steps.run(
         f"train {run.label()}",
         ckpt,

@@ -274,3 +274,26 @@ def test_evaluations_run_again_episodes_a_loaded_machine_stopped(reproduce, tmp_
     with pytest.raises(SystemExit) as exc:
         reproduce.main(["--out", str(out), "--retries", "-1", "--dry-run"])
     assert exc.value.code == 2
+
+
+def test_a_training_interrupted_before_is_said_to_go_on(reproduce, tmp_path: Path) -> None:
+    import torch
+
+    from civil.trainer.config import preset
+    from civil.trainer.state import TrainingState, save_state, state_path
+
+    steps = reproduce.Steps(tmp_path / "out", dry_run=True)
+    run = reproduce.Run("light", 40, 0, "civil")
+    state = state_path(run.folder(steps.out) / "civil.pt")
+    cfg = preset("fast", "civil")
+    save_state(  # what a training stopped after its 31st epoch left (weights aside)
+        state,
+        TrainingState(1, 30, cfg, {}, {}, {}, {}, 0.5, {}, {}, {}, torch.get_rng_state(), 3100.0),
+    )
+    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50) is None
+    log = (steps.out / "reproduce.log").read_text()
+    assert "interrupted after epoch 31 of 100 of phase 1 (3100 s); goes on from there" in log
+    assert "would run civil-train" in log and "--resume" in log
+    state.write_bytes(b"damaged")
+    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50) is None
+    assert "its state cannot be continued" in (steps.out / "reproduce.log").read_text()
