@@ -4,7 +4,7 @@ ground-truth positions as its explicit features.
 
     python bench/policy_ceiling.py DATA.hdf5 [--epochs 100] [--no-grasp-point]
                                    [--history 4] [--episodes 10] [--json]
-                                   [--marker-tokens] [--readout mean|query]
+                                   [--marker-tokens] [--readout mean|query] [--marker-select]
                                    [--first-window-weight W] [--target-only]
 
 What it answers: with perfect features, how often does the policy succeed? Whatever the
@@ -136,6 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--marker-tokens", action="store_true", help="one explicit token per marker")
     p.add_argument(
+        "--marker-select",
+        action="store_true",
+        help="the explicit token holds one marker, chosen by a softmax over the implicit features",
+    )
+    p.add_argument(
         "--readout",
         choices=READOUTS,
         default="mean",
@@ -174,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         marker_dim=frames.meta.marker_dim,
         relative_markers=args.relative_markers,
         marker_tokens=args.marker_tokens,
+        marker_select=args.marker_select,
         readout=args.readout,
     )
     train_eps, val_eps = split_episodes(len(frames.episodes), 0.1, args.seed)
@@ -285,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         "relative_markers": cfg.relative_markers,
         "target_only": args.target_only,
         "marker_tokens": cfg.marker_tokens,
+        "marker_select": cfg.marker_select,
         "readout": cfg.readout,
         "first_window_weight": args.first_window_weight,
         "episodes_per_split": args.episodes,

@@ -150,6 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
         "preset's, no: one token for all of them)",
     )
     p.add_argument(
+        "--marker-select",
+        action=argparse.BooleanOptionalAction,
+        help="whether the explicit token holds one marker's reading, chosen by a softmax over "
+        "the markers computed from the implicit features (default: the preset's, no)",
+    )
+    p.add_argument(
         "--readout",
         choices=READOUTS,
         help="what the action network reads: the mean of the last step's tokens, or a query "
@@ -255,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["marker_tokens"] = args.marker_tokens
         if args.readout is not None:
             overrides["readout"] = args.readout
+        if args.marker_select is not None:
+            overrides["marker_select"] = args.marker_select
         if args.phase2_select is not None:
             overrides["phase2_select"] = args.phase2_select
         if args.phase1_play_frames is not None:

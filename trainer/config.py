@@ -95,6 +95,12 @@ class ModelConfig:
     # token of its own per step, which attends to the others like any token. With a token
     # per marker the query can attend to the one the light names.
     readout: str = "mean"
+    # The explicit token holds one marker's reading and relative position: a weighted sum
+    # of the markers' rows, the weights a softmax over the markers computed from the step's
+    # implicit features (static and ego). Where the light names the object that matters,
+    # the choice is then a gate on the markers and the position reaches the action network
+    # as it would with the one marker only, rather than a routing the MLPs must learn.
+    marker_select: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -123,10 +129,16 @@ class ModelConfig:
             )
         if self.readout not in READOUTS:
             raise ValueError(f"ModelConfig.readout must be one of {READOUTS}, got {self.readout!r}")
-        if (self.relative_markers or self.marker_tokens) and self.marker_dim % 6:
+        if (self.relative_markers or self.marker_tokens or self.marker_select) and (
+            self.marker_dim % 6
+        ):
             raise ValueError(
-                f"ModelConfig.relative_markers and marker_tokens need 6 numbers per marker, "
-                f"marker_dim is {self.marker_dim}"
+                f"ModelConfig.relative_markers, marker_tokens and marker_select need 6 numbers "
+                f"per marker, marker_dim is {self.marker_dim}"
+            )
+        if self.marker_tokens and self.marker_select:
+            raise ValueError(
+                "ModelConfig.marker_tokens and marker_select are two structures; choose one"
             )
         if self.history < 0:
             raise ValueError(f"ModelConfig.history must be >= 0, got {self.history}")
@@ -153,6 +165,8 @@ class ModelConfig:
     @property
     def explicit_token_dim(self) -> int:
         """What one explicit token embeds: all of the explicit input, or one marker's."""
+        if self.marker_select:
+            return self.explicit_input_dim // self.markers
         return self.explicit_input_dim // self.explicit_tokens
 
     @property

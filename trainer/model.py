@@ -268,6 +268,11 @@ class Policy(nn.Module):
         self.window = cfg.window
         self.markers = cfg.markers
         self.marker_tokens = cfg.marker_tokens
+        self.select = None
+        if cfg.marker_select:  # starts at the mean of the markers
+            self.select = nn.Linear(cfg.static_implicit_dim + cfg.ego_dim, cfg.markers)
+            nn.init.zeros_(self.select.weight)
+            nn.init.zeros_(self.select.bias)
         self.relative = cfg.relative_markers
         self.query = cfg.readout == "query"
         self.tokens = self.TOKENS - 1 + cfg.explicit_tokens + int(self.query)  # per step
@@ -298,6 +303,10 @@ class Policy(nn.Module):
         one token, or one row per marker (its 6 numbers, then its relative position)."""
         if not self.marker_tokens:
             return explicit[:, :, None]
+        return self.marker_rows(explicit)
+
+    def marker_rows(self, explicit: torch.Tensor) -> torch.Tensor:
+        """(B, T, 6m [+ 3m]) -> (B, T, m, 6 [+ 3]): each marker's numbers in a row."""
         b, t, _ = explicit.shape
         m = self.markers
         rows = explicit[..., : 6 * m].reshape(b, t, m, 6)
@@ -309,9 +318,15 @@ class Policy(nn.Module):
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
         b, t, _ = state.shape  # (B, T, *)
+        if self.select is not None:
+            weights = torch.softmax(self.select(torch.cat([static, ego], dim=-1)), dim=-1)
+            chosen = (weights[..., None] * self.marker_rows(explicit)).sum(dim=2)
+            marked = chosen[:, :, None]  # (B, T, 1, 6 [+ 3])
+        else:
+            marked = self.per_marker(explicit)
         parts = [
             self.embed_state(state)[:, :, None],
-            self.embed_explicit(self.per_marker(explicit)),
+            self.embed_explicit(marked),
             self.embed_static(static)[:, :, None],
             self.embed_ego(ego)[:, :, None],
         ]

@@ -68,10 +68,17 @@ def test_parity_within_tolerance(tmp_path: Path, method: str, encoder: str) -> N
     assert action.shape == (1, 8)
 
 
-def test_a_token_per_marker_and_the_query_read_out_export_with_parity(tmp_path: Path) -> None:
-    cfg = preset("fast", "civil", marker_dim=12, marker_tokens=True, readout="query")
+@pytest.mark.parametrize(
+    "structure",
+    [{"marker_tokens": True, "readout": "query"}, {"marker_select": True}],
+    ids=["marker tokens, query", "marker select"],
+)
+def test_the_policy_structures_export_with_parity(tmp_path: Path, structure: dict) -> None:
+    cfg = preset("fast", "civil", marker_dim=12, **structure)
     torch.manual_seed(0)
     model = CivilModel(cfg.model, with_causal=True)
+    if model.policy.select is not None:  # a gate that chooses, not the mean it starts at
+        torch.nn.init.normal_(model.policy.select.weight, std=1.0)
     meta = {**META, "marker_dim": 12, "marked": ["blue block", "pink block"]}
     save_checkpoint(tmp_path / "model.pt", model.eval(), cfg, meta, {"epoch": []})
     report = export(tmp_path / "model.pt", tmp_path / "out")

@@ -45,6 +45,7 @@ STRUCTURES = {
     "one explicit token": {},
     "a token per marker, query": {"marker_dim": 12, "marker_tokens": True, "readout": "query"},
     "query": {"marker_dim": 12, "readout": "query"},
+    "one marker chosen by the implicit features": {"marker_dim": 12, "marker_select": True},
 }
 
 
@@ -92,13 +93,47 @@ def test_marker_tokens_share_one_embedding_and_differ_by_type() -> None:
     torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
 
 
+def test_marker_select_feeds_the_chosen_markers_row_alone() -> None:
+    """The gate starts at the mean of the markers; once it chooses one, the other's
+    reading no longer reaches the action."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(marker_dim=12, marker_select=True)
+    policy = Policy(cfg).eval()
+    assert policy.tokens == 4 and policy.embed_explicit.in_features == 6 + 3
+    t = cfg.window
+    state = torch.randn(2, t, cfg.state_token_dim)
+    explicit = torch.randn(2, t, cfg.explicit_input_dim)
+    static, ego = torch.randn(2, t, cfg.static_implicit_dim), torch.randn(2, t, cfg.ego_dim)
+    out = policy(state, explicit, static, ego)
+    swapped = torch.cat(
+        [explicit[..., 6:12], explicit[..., :6], explicit[..., 15:18], explicit[..., 12:15]], -1
+    )
+    torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():  # the implicit features' first number names the second marker
+        policy.select.weight.zero_()
+        policy.select.weight[1, 0] = 100.0
+    static[..., 0] = 1.0
+    chosen = policy(state, explicit, static, ego)
+    other = explicit.clone()
+    other[..., :6] += torch.randn(2, t, 6)
+    other[..., 12:15] += torch.randn(2, t, 3)
+    torch.testing.assert_close(policy(state, other, static, ego), chosen, atol=1e-5, rtol=1e-5)
+    moved = explicit.clone()
+    moved[..., 15:18] += 1.0
+    assert not torch.allclose(policy(state, moved, static, ego), chosen, atol=1e-4)
+
+
 def test_policy_structures_are_checked() -> None:
     with pytest.raises(ValueError, match="readout must be one of"):
         ModelConfig(readout="max")
     with pytest.raises(ValueError, match="6 numbers per marker"):
         ModelConfig(marker_dim=8, relative_markers=False, marker_tokens=True)
+    with pytest.raises(ValueError, match="6 numbers per marker"):
+        ModelConfig(marker_dim=8, relative_markers=False, marker_select=True)
+    with pytest.raises(ValueError, match="two structures"):
+        ModelConfig(marker_dim=12, marker_tokens=True, marker_select=True)
     old = ModelConfig().to_dict()
-    for key in ("marker_tokens", "readout"):  # a checkpoint from before them
+    for key in ("marker_tokens", "readout", "marker_select"):  # a checkpoint from before them
         del old[key]
     assert ModelConfig.from_dict(old) == ModelConfig()
 

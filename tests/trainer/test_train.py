@@ -760,3 +760,14 @@ def test_each_phase1_batch_shows_the_asked_play_frames_where_markers_train(
     old = tiny(method).to_dict()
     del old["phase1_play_frames"]  # a checkpoint saved before the option trained without
     assert TrainConfig.from_dict(old).phase1_play_frames == 0
+
+
+def test_civil_train_passes_marker_select_to_the_model(tmp_path: Path, capsys) -> None:
+    from civil.trainer.cli import main
+
+    argv = [str(tmp_path / "d.hdf5"), "--out", str(tmp_path / "m.pt"), "--no-progress"]
+    assert main([*argv, "--marker-select", "--marker-tokens"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "two structures" in err
+    assert main([*argv, "--marker-select"]) == 2  # the structure is fine; the data is missing
+    assert "no such dataset" in capsys.readouterr().err
