@@ -220,6 +220,12 @@ def main(argv: list[str] | None = None) -> int:
     model.eval()
     with torch.no_grad():
         fit = {"train_action_mse": float(loss(train_rows)), "val_action_mse": float(loss(val_rows))}
+        if model.policy.select is not None:  # the gate's weights over the markers, per light
+            for name, light in (("on", 1.0), ("off", -1.0)):
+                x = torch.zeros(1, cfg.static_implicit_dim)
+                x[0, 0] = light
+                w = model.policy.selection(x, torch.zeros(1, cfg.ego_dim))[0]
+                fit[f"select_light_{name}"] = [round(float(v), 4) for v in w]
     train_s = time.perf_counter() - t0
 
     env = SimEnv(render=True)

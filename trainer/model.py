@@ -261,6 +261,10 @@ class Policy(nn.Module):
     """
 
     TOKENS = 4  # per step with one explicit token and the mean read-out
+    # marker_select's logits are this times a linear map: Adam moves a weight by about the
+    # learning rate a step, so without it 1000 steps at 1e-3 leave a gate on a +-1 light
+    # at about 0.7 / 0.3, a blend of the two positions rather than a choice.
+    SELECT_GAIN = 10.0
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -305,6 +309,12 @@ class Policy(nn.Module):
             return explicit[:, :, None]
         return self.marker_rows(explicit)
 
+    def selection(self, static: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """marker_select's weights over the markers (..., m) from the implicit features."""
+        assert self.select is not None
+        logits = self.SELECT_GAIN * self.select(torch.cat([static, ego], dim=-1))
+        return torch.softmax(logits, dim=-1)
+
     def marker_rows(self, explicit: torch.Tensor) -> torch.Tensor:
         """(B, T, 6m [+ 3m]) -> (B, T, m, 6 [+ 3]): each marker's numbers in a row."""
         b, t, _ = explicit.shape
@@ -319,7 +329,7 @@ class Policy(nn.Module):
     ) -> torch.Tensor:
         b, t, _ = state.shape  # (B, T, *)
         if self.select is not None:
-            weights = torch.softmax(self.select(torch.cat([static, ego], dim=-1)), dim=-1)
+            weights = self.selection(static, ego)
             chosen = (weights[..., None] * self.marker_rows(explicit)).sum(dim=2)
             marked = chosen[:, :, None]  # (B, T, 1, 6 [+ 3])
         else:
