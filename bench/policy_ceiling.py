@@ -49,7 +49,7 @@ from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, READOUTS, preset
 from civil.trainer.data import Normalisation, first_frames, load_frames, split_episodes, windows
-from civil.trainer.model import CivilModel
+from civil.trainer.model import CivilModel, Policy
 from civil.trainer.train import first_weighted
 
 
@@ -141,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the explicit token holds one marker, chosen by a softmax over the implicit features",
     )
     p.add_argument(
+        "--select-gain",
+        type=float,
+        help="with --marker-select, the gain of its logits (default: the policy's, "
+        f"{Policy.SELECT_GAIN:g})",
+    )
+    p.add_argument(
         "--readout",
         choices=READOUTS,
         default="mean",
@@ -186,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=False)
     norm.load_into(model)
+    if args.select_gain is not None:
+        model.policy.SELECT_GAIN = args.select_gain
     markers = positions_only(
         carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
     )
@@ -298,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         "target_only": args.target_only,
         "marker_tokens": cfg.marker_tokens,
         "marker_select": cfg.marker_select,
+        "select_gain": model.policy.SELECT_GAIN if cfg.marker_select else None,
         "readout": cfg.readout,
         "first_window_weight": args.first_window_weight,
         "episodes_per_split": args.episodes,
