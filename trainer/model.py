@@ -263,8 +263,10 @@ class Policy(nn.Module):
     TOKENS = 4  # per step with one explicit token and the mean read-out
     # marker_select's logits are this times a linear map: Adam moves a weight by about the
     # learning rate a step, so without it 1000 steps at 1e-3 leave a gate on a +-1 light
-    # at about 0.7 / 0.3, a blend of the two positions rather than a choice.
-    SELECT_GAIN = 10.0
+    # at about 0.7 / 0.3, a blend of the two positions rather than a choice. On stack's
+    # ceiling the gate put 0.81-0.93 on the target at 10 and 0.92-0.94 at 30, and test
+    # scenes went from 10/30 to 17/30 (docs/RESULTS.md, twenty-third round).
+    SELECT_GAIN = 30.0
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
