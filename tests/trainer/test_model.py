@@ -72,6 +72,19 @@ def test_policy_is_block_causal_in_time(structure: str) -> None:
     assert torch.equal(allowed, steps[None, :] <= steps[:, None])
 
 
+def _two_markers(cfg: ModelConfig) -> tuple[torch.Tensor, ...]:
+    """A window's random policy inputs with two markers, and its explicit input with the
+    markers' readings (and relative positions) swapped."""
+    t = cfg.window
+    state = torch.randn(2, t, cfg.state_token_dim)
+    explicit = torch.randn(2, t, cfg.explicit_input_dim)
+    static, ego = torch.randn(2, t, cfg.static_implicit_dim), torch.randn(2, t, cfg.ego_dim)
+    swapped = torch.cat(
+        [explicit[..., 6:12], explicit[..., :6], explicit[..., 15:18], explicit[..., 12:15]], -1
+    )
+    return state, explicit, static, ego, swapped
+
+
 def test_marker_tokens_share_one_embedding_and_differ_by_type() -> None:
     """Swapping two markers' readings and their token types leaves the action as it was:
     each marker is a token of its own, told apart only by its type."""
@@ -79,14 +92,8 @@ def test_marker_tokens_share_one_embedding_and_differ_by_type() -> None:
     cfg = ModelConfig(marker_dim=12, marker_tokens=True, readout="query")
     policy = Policy(cfg).eval()
     assert policy.tokens == 6 and policy.embed_explicit.in_features == 6 + 3
-    t = cfg.window
-    state = torch.randn(2, t, cfg.state_token_dim)
-    explicit = torch.randn(2, t, cfg.explicit_input_dim)
-    static, ego = torch.randn(2, t, cfg.static_implicit_dim), torch.randn(2, t, cfg.ego_dim)
+    state, explicit, static, ego, swapped = _two_markers(cfg)
     out = policy(state, explicit, static, ego)
-    swapped = torch.cat(
-        [explicit[..., 6:12], explicit[..., :6], explicit[..., 15:18], explicit[..., 12:15]], -1
-    )
     assert not torch.allclose(policy(state, swapped, static, ego), out, atol=1e-4)
     with torch.no_grad():
         policy.token_type[[1, 2]] = policy.token_type[[2, 1]].clone()
@@ -100,14 +107,8 @@ def test_marker_select_feeds_the_chosen_markers_row_alone() -> None:
     cfg = ModelConfig(marker_dim=12, marker_select=True)
     policy = Policy(cfg).eval()
     assert policy.tokens == 4 and policy.embed_explicit.in_features == 6 + 3
-    t = cfg.window
-    state = torch.randn(2, t, cfg.state_token_dim)
-    explicit = torch.randn(2, t, cfg.explicit_input_dim)
-    static, ego = torch.randn(2, t, cfg.static_implicit_dim), torch.randn(2, t, cfg.ego_dim)
+    state, explicit, static, ego, swapped = _two_markers(cfg)
     out = policy(state, explicit, static, ego)
-    swapped = torch.cat(
-        [explicit[..., 6:12], explicit[..., :6], explicit[..., 15:18], explicit[..., 12:15]], -1
-    )
     torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
     with torch.no_grad():  # the implicit features' first number names the second marker
         policy.select.weight.zero_()
@@ -115,8 +116,8 @@ def test_marker_select_feeds_the_chosen_markers_row_alone() -> None:
     static[..., 0] = 1.0
     chosen = policy(state, explicit, static, ego)
     other = explicit.clone()
-    other[..., :6] += torch.randn(2, t, 6)
-    other[..., 12:15] += torch.randn(2, t, 3)
+    other[..., :6] += torch.randn(2, cfg.window, 6)
+    other[..., 12:15] += torch.randn(2, cfg.window, 3)
     torch.testing.assert_close(policy(state, other, static, ego), chosen, atol=1e-5, rtol=1e-5)
     moved = explicit.clone()
     moved[..., 15:18] += 1.0
