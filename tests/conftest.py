@@ -14,13 +14,14 @@ from pathlib import Path
 import pytest
 
 from civil.runtime.protocol import JointState, Keys, ResetReply, ResetRequest
+from civil.runtime.transport import Latest, ZenohSettings, free_endpoint, open_client_session
 
 # Under pytest-xdist (README's test command runs one worker per core) each worker and the
 # processes it starts use one thread: two workers each training on both cores would
-# halve each other's speed and starve the real-time tests of the other.
+# halve each other's speed and starve the real-time tests of the other. Set before any
+# test module imports torch (civil.runtime does not).
 if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-from civil.runtime.transport import Latest, ZenohSettings, free_endpoint, open_client_session
 
 
 @dataclass

@@ -52,12 +52,17 @@ def save_checkpoint(
         {
             "format": CHECKPOINT_FORMAT,
             "format_version": CHECKPOINT_VERSION,
-            "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+            "state_dict": cpu_tensors(model.state_dict()),
             "config_json": json.dumps(config.to_dict()),
             "meta_json": json.dumps(meta),
             "history_json": json.dumps(history),
         },
     )
+
+
+def cpu_tensors(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A state_dict as plain contiguous CPU tensors, as the files keep them."""
+    return {k: v.detach().cpu().contiguous() for k, v in state_dict.items()}
 
 
 def write_atomic(path: Path, blob: dict[str, Any]) -> None:

@@ -292,12 +292,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(
                 "--resume: a training state is kept for one process, not under torchrun"
             )
-        if state is not None and state.exists() and not args.resume:
-            raise ValueError(
-                f"{state}: an interrupted training's state; --resume goes on from it, "
-                "or delete it to start afresh"
-            )
         if state is not None and state.exists():
+            if not args.resume:
+                raise ValueError(
+                    f"{state}: an interrupted training's state; --resume goes on from it, "
+                    "or delete it to start afresh"
+                )
             print(f"civil-train: going on from {state}", file=sys.stderr)
         progress = None if args.no_progress or rank != 0 else _progress_bar()
         result = train(

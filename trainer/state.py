@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from civil.trainer.checkpoint import read_weights_only, write_atomic
+from civil.trainer.checkpoint import cpu_tensors, read_weights_only, write_atomic
 from civil.trainer.config import TrainConfig
 
 STATE_FORMAT = "civil-training-state"
@@ -52,10 +52,6 @@ def state_path(checkpoint: Path) -> Path:
     return checkpoint.with_name(checkpoint.name + ".state")
 
 
-def _cpu(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().contiguous().clone() for k, v in d.items()}
-
-
 def save_state(path: Path, s: TrainingState) -> None:
     blob = {
         "format": STATE_FORMAT,
@@ -64,14 +60,14 @@ def save_state(path: Path, s: TrainingState) -> None:
         "epoch": s.epoch,
         "config_json": json.dumps(s.config.to_dict()),
         "data_json": json.dumps(s.data),
-        "model": _cpu(s.model),
+        "model": cpu_tensors(s.model),
         "optimizer": s.optimizer,
         "scheduler": s.scheduler,
         "best_score": s.best_score,
-        "best": _cpu(s.best),
+        "best": cpu_tensors(s.best),
         "history_json": json.dumps(s.history),
         "rng_json": json.dumps(s.rng),
-        "torch_rng": s.torch_rng.clone(),
+        "torch_rng": s.torch_rng,
         "seconds": s.seconds,
     }
     write_atomic(path, blob)
