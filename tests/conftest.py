@@ -99,14 +99,36 @@ def reset(session, keys: Keys, scene: str = "", seq: int = 1) -> ResetReply:
     return ResetReply.decode(replies[0].ok.payload.to_bytes())
 
 
-@pytest.fixture(scope="session")
-def tiny_pick_dataset(tmp_path_factory) -> Path:
-    """A small real dataset: 6 pick demonstrations and 2 play episodes, collected with the
-    real simulator, expert and language grounding."""
+def collected_once(tmp_path_factory, name: str, task: str, episodes: int, play: int) -> Path:
+    """A small real dataset, collected with the real simulator, expert and language
+    grounding once per test run: under pytest-xdist the first worker to ask collects it,
+    under a lock, into the run's directory that all workers share, and the others read it
+    (the tests only read it). Collecting it is a worker's longest setup."""
+    from filelock import FileLock
+
     from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder
 
-    out = tmp_path_factory.mktemp("data") / "pick.hdf5"
-    collect(
-        CollectConfig(task="pick", out=out, episodes=6, play=2, progress=False), packaged_grounder()
-    )
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / f"{name}.hdf5"
+    with FileLock(f"{out}.lock"):
+        if not out.exists():
+            part = tmp_path_factory.mktemp(f"{name}-collecting") / out.name
+            collect(
+                CollectConfig(task=task, out=part, episodes=episodes, play=play, progress=False),
+                packaged_grounder(),
+            )
+            os.replace(part, out)  # whole or not at all for the workers that wait
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_pick_dataset(tmp_path_factory) -> Path:
+    """6 pick demonstrations and 2 play episodes."""
+    return collected_once(tmp_path_factory, "pick", "pick", episodes=6, play=2)
+
+
+@pytest.fixture(scope="session")
+def tiny_light_dataset(tmp_path_factory) -> Path:
+    """4 light demonstrations and 1 play episode."""
+    return collected_once(tmp_path_factory, "light", "light", episodes=4, play=1)

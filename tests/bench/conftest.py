@@ -88,18 +88,5 @@ def success_map() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
-def tiny_light_dataset(tmp_path_factory) -> Path:
-    """4 light demonstrations and 1 play episode, collected for real."""
-    from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder
-
-    out = tmp_path_factory.mktemp("data") / "light.hdf5"
-    collect(
-        CollectConfig(task="light", out=out, episodes=4, play=1, progress=False),
-        packaged_grounder(),
-    )
-    return out
-
-
-@pytest.fixture(scope="module")
 def onpolicy_play() -> ModuleType:
     return load_bench("onpolicy_play")

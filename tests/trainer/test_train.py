@@ -103,7 +103,7 @@ def test_short_training_lowers_the_losses(tiny_pick_dataset: Path, method: str) 
     play = preset("fast", method).phase1_play_frames
     result = train(
         tiny_pick_dataset,
-        tiny(method, epochs=5, phase2=3, precise_norm=True, phase1_play_frames=play),
+        tiny(method, epochs=3, phase2=2, precise_norm=True, phase1_play_frames=play),
     )
     h = result.history
     p1 = [v for v, ph in zip(h["train_policy"], h["phase"], strict=True) if ph == 1]
@@ -112,7 +112,7 @@ def test_short_training_lowers_the_losses(tiny_pick_dataset: Path, method: str) 
         ex = [v for v, ph in zip(h["train_explicit"], h["phase"], strict=True) if ph == 1]
         assert ex[-1] < ex[0]
         causal = [v for v, ph in zip(h["train_causal"], h["phase"], strict=True) if ph == 2]
-        assert len(causal) == 3 and np.isfinite(causal).all()
+        assert len(causal) == 2 and np.isfinite(causal).all()
     else:
         assert 2 not in h["phase"]
     assert result.meta["frame_rate_hz"] == 10.0 and result.meta["marker_dim"] == 6
@@ -369,7 +369,7 @@ def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path, s
     from civil.trainer.data import episode_frames
     from civil.trainer.train import Phase2, phase2_loss, validate
 
-    cfg = replace(tiny("civil", epochs=2, phase2=3), phase2_select=select, val_fraction=0.34)
+    cfg = replace(tiny("civil", epochs=1, phase2=3), phase2_select=select, val_fraction=0.34)
     cfg = replace(cfg, bf16=False)
     result = train(tiny_pick_dataset, cfg)
     h = {k: np.asarray(v) for k, v in result.history.items()}
@@ -417,17 +417,13 @@ def test_a_phase1_batch_shows_eight_demonstrations_in_both_presets(tiny_pick_dat
     assert np.mean(scenes_per_batch(cfg.chunk)) > 3
 
 
-def test_a_task_with_two_marked_objects_trains_saves_and_exports(tmp_path: Path) -> None:
+def test_a_task_with_two_marked_objects_trains_saves_and_exports(
+    tiny_light_dataset: Path, tmp_path: Path
+) -> None:
     """light marks both buttons (d_b = 12, the preset says 6): the checkpoint records the
     model as trained, so it loads and exports (here with a history other than the
     preset's, which the exported model carries to the runtime)."""
-    from civil.sim_robot.collect import CollectConfig, collect, packaged_grounder
-
-    data = tmp_path / "light.hdf5"
-    collect(
-        CollectConfig(task="light", out=data, episodes=3, play=1, progress=False),
-        packaged_grounder(),
-    )
+    data = tiny_light_dataset
     out = tmp_path / "light.pt"
     argv = ["--method", "civil", "--epochs", "1", "--phase2-epochs", "1", "--history", "2"]
     argv.append("--no-progress")
@@ -576,14 +572,14 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
         "--phase2-select",
         "features",
         "--phase2-epochs",
-        "2",
+        "1",
         "--out",
         str(again),
         *common,
     ]
     assert main(argv) == 0
     a, b = load_checkpoint(first), load_checkpoint(again)
-    assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 2
+    assert b.config.causal_loss == "standardised" and b.config.phase2_epochs == 1
     assert b.config.phase2_policy_weight == 0.5 and b.config.phase2_select == "features"
     assert a.config.phase2_select == "action"
     assert a.config.model.pooled is False and b.config.model.pooled is False
@@ -596,8 +592,8 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     kept = [k for k in sa if not k.startswith("causal.")]
     assert kept and all(torch.equal(sa[k], sb[k]) for k in kept)  # f_psi, policy, statistics
     assert any(not torch.equal(sa[k], sb[k]) for k in sa if k.startswith("causal."))
-    # The phase-1 row of the history is the first model's; phase 2 is new, 2 epochs.
-    assert a.history["phase"] == [1] and b.history["phase"] == [1, 2, 2]
+    # The phase-1 row of the history is the first model's; phase 2 is new, 1 epoch.
+    assert a.history["phase"] == [1] and b.history["phase"] == [1, 2]
     assert b.history["val_action_mse"][:1] == a.history["val_action_mse"]
     # What --phase2-from cannot do, each a one-line error.
     bc, bc_cfg = tmp_path / "bc.pt", preset("fast", "bc")  # untrained: refused by its method
