@@ -5,6 +5,7 @@ ground-truth positions as its explicit features.
     python bench/policy_ceiling.py DATA.hdf5 [--epochs 100] [--no-grasp-point]
                                    [--history 4] [--episodes 10] [--json]
                                    [--marker-tokens] [--readout mean|query] [--marker-select]
+                                   [--select-mixture]
                                    [--first-window-weight W] [--target-only]
 
 What it answers: with perfect features, how often does the policy succeed? Whatever the
@@ -141,6 +142,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the explicit token holds one marker, chosen by a softmax over the implicit features",
     )
     p.add_argument(
+        "--select-mixture",
+        action="store_true",
+        help="with --marker-select, train its gate as a mixture of experts over the markers "
+        "and feed the chosen marker's row alone",
+    )
+    p.add_argument(
         "--select-gain",
         type=float,
         help="with --marker-select, the gain of its logits (default: the policy's, "
@@ -186,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         relative_markers=args.relative_markers,
         marker_tokens=args.marker_tokens,
         marker_select=args.marker_select,
+        select_mixture=args.select_mixture,
         readout=args.readout,
     )
     train_eps, val_eps = split_episodes(len(frames.episodes), 0.1, args.seed)
@@ -206,10 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     def loss(rows: np.ndarray, first_weight: float = 1.0) -> torch.Tensor:
         r = torch.from_numpy(rows)
         zeros = torch.zeros(*rows.shape, cfg.static_implicit_dim)
-        pred = model.policy_forward(frames.state[r], markers[r], implicit[r], zeros)
         last = torch.from_numpy(rows[:, -1])
         target = model.policy_target(frames.state[last], frames.actions[last])
-        per_window = ((pred - target) ** 2).mean(dim=1)
+        per_window = model.policy_error(frames.state[r], markers[r], implicit[r], zeros, target)
         return first_weighted(per_window, first[last], first_weight)
 
     opt = torch.optim.AdamW(model.policy.parameters(), lr=1e-3, weight_decay=1e-4)
@@ -306,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
         "target_only": args.target_only,
         "marker_tokens": cfg.marker_tokens,
         "marker_select": cfg.marker_select,
+        "select_mixture": cfg.select_mixture,
         "select_gain": model.policy.SELECT_GAIN if cfg.marker_select else None,
         "readout": cfg.readout,
         "first_window_weight": args.first_window_weight,

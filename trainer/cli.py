@@ -156,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
         "the markers computed from the implicit features (default: the preset's, no)",
     )
     p.add_argument(
+        "--select-mixture",
+        action=argparse.BooleanOptionalAction,
+        help="with --marker-select, whether its gate learns as a mixture of experts over the "
+        "markers and the chosen marker's row alone is fed (default: the preset's, no)",
+    )
+    p.add_argument(
         "--readout",
         choices=READOUTS,
         help="what the action network reads: the mean of the last step's tokens, or a query "
@@ -263,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["readout"] = args.readout
         if args.marker_select is not None:
             overrides["marker_select"] = args.marker_select
+        if args.select_mixture is not None:
+            overrides["select_mixture"] = args.select_mixture
         if args.phase2_select is not None:
             overrides["phase2_select"] = args.phase2_select
         if args.phase1_play_frames is not None:

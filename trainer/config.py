@@ -101,6 +101,15 @@ class ModelConfig:
     # the choice is then a gate on the markers and the position reaches the action network
     # as it would with the one marker only, rather than a routing the MLPs must learn.
     marker_select: bool = False
+    # How marker_select's gate learns. Off: the blend above, in training and at run time.
+    # On: a mixture of experts over the markers. Training runs the policy on each marker's
+    # row alone and weighs each one's squared error by the gate (at the window's last step),
+    # so the gate moves towards the marker whose row predicts the action best; at run time
+    # (and in validation) the explicit token holds the row of the gate's largest weight.
+    # A blend moves the gate by how the action network uses the blended position; on
+    # light's training scenes, where the other button's side mirrors the target's, that
+    # settled it on the wrong button (docs/RESULTS.md, twenty-fourth round).
+    select_mixture: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -136,6 +145,8 @@ class ModelConfig:
                 f"ModelConfig.relative_markers, marker_tokens and marker_select need 6 numbers "
                 f"per marker, marker_dim is {self.marker_dim}"
             )
+        if self.select_mixture and not self.marker_select:
+            raise ValueError("ModelConfig.select_mixture is how marker_select learns; it needs it")
         if self.marker_tokens and self.marker_select:
             raise ValueError(
                 "ModelConfig.marker_tokens and marker_select are two structures; choose one"

@@ -275,6 +275,7 @@ class Policy(nn.Module):
         self.markers = cfg.markers
         self.marker_tokens = cfg.marker_tokens
         self.select = None
+        self.mixture = cfg.select_mixture
         if cfg.marker_select:  # starts at the mean of the markers
             self.select = nn.Linear(cfg.static_implicit_dim + cfg.ego_dim, cfg.markers)
             nn.init.zeros_(self.select.weight)
@@ -329,13 +330,30 @@ class Policy(nn.Module):
     def forward(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
+        if self.select is None:
+            return self.act(state, self.per_marker(explicit), static, ego)
+        weights = self.selection(static, ego)  # (B, T, m)
+        if self.mixture:  # the largest weight's row; the mean of the rows on a tie (at start)
+            top = (weights == weights.amax(dim=-1, keepdim=True)).to(weights.dtype)
+            weights = top / top.sum(dim=-1, keepdim=True)
+        chosen = (weights[..., None] * self.marker_rows(explicit)).sum(dim=2)
+        return self.act(state, chosen[:, :, None], static, ego)
+
+    def each_marker(
+        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """select_mixture's experts: the output with each marker's row alone in the explicit
+        token (B, m, out), and the gate's weights at the window's last step (B, m)."""
+        rows = self.marker_rows(explicit)
+        outs = [self.act(state, rows[:, :, i : i + 1], static, ego) for i in range(self.markers)]
+        return torch.stack(outs, dim=1), self.selection(static[:, -1], ego[:, -1])
+
+    def act(
+        self, state: torch.Tensor, marked: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> torch.Tensor:
+        """The transformer and the action network on the explicit token(s) ``marked``
+        (B, T, tokens, *)."""
         b, t, _ = state.shape  # (B, T, *)
-        if self.select is not None:
-            weights = self.selection(static, ego)
-            chosen = (weights[..., None] * self.marker_rows(explicit)).sum(dim=2)
-            marked = chosen[:, :, None]  # (B, T, 1, 6 [+ 3])
-        else:
-            marked = self.per_marker(explicit)
         parts = [
             self.embed_state(state)[:, :, None],
             self.embed_explicit(marked),
@@ -455,6 +473,30 @@ class CivilModel(nn.Module):
             static,
             ego,
         )
+
+    def policy_error(
+        self,
+        state: torch.Tensor,
+        explicit: torch.Tensor,
+        static: torch.Tensor,
+        ego: torch.Tensor,
+        target: torch.Tensor,
+    ) -> torch.Tensor:
+        """Each window's squared error against ``policy_target``'s (B, *), averaged over
+        the outputs (B,): L_policy's terms. In training with select_mixture, the gate's
+        weighted sum of each marker's own error; otherwise that of ``policy_forward``."""
+        if not (self.training and self.cfg.select_mixture):
+            pred = self.policy_forward(state, explicit, static, ego)
+            return ((pred.float() - target) ** 2).mean(dim=-1)
+        grasp = self.kinematics(state[..., :7])
+        outs, weights = self.policy.each_marker(
+            self.normalise_state(state, grasp),
+            self.explicit_input(explicit, state, grasp),
+            static,
+            ego,
+        )
+        errors = ((outs.float() - target[:, None]) ** 2).mean(dim=-1)  # (B, m)
+        return (weights.float() * errors).sum(dim=-1)
 
     def policy_target(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Raw states and actions (B, 8) -> what ``policy_forward`` is trained to give."""

@@ -198,10 +198,9 @@ class Phase1(nn.Module):
         w = torch.from_numpy(batch.windows)
         state = frames.state[torch.from_numpy(batch.frames)][w]  # (B, T, 8)
         to_policy = explicit.detach() if self.detach_explicit else explicit
-        pred = m.policy_forward(state, to_policy[w], implicit[w], ego_f[w])
         last = torch.from_numpy(batch.targets)
         target = m.policy_target(frames.state[last], frames.actions[last])
-        per_window = ((pred.float() - target) ** 2).mean(dim=1)
+        per_window = m.policy_error(state, to_policy[w], implicit[w], ego_f[w], target)
         if self.is_first is None:
             first = torch.zeros_like(per_window, dtype=torch.bool)
         else:
@@ -393,10 +392,11 @@ def validate(
             ex, im, eg = encoders(s, e)
         w = torch.from_numpy(batch.windows)
         state = frames.state[torch.from_numpy(batch.frames)][w]
-        pred = model.policy_forward(state, ex.float()[w], im.float()[w], eg.float()[w])
         last = torch.from_numpy(batch.targets)
         target = model.policy_target(frames.state[last], frames.actions[last])
-        per_window.append(((pred.float() - target) ** 2).mean(dim=1))
+        per_window.append(
+            model.policy_error(state, ex.float()[w], im.float()[w], eg.float()[w], target)
+        )
         first.append(torch.from_numpy(is_first[batch.targets]))
     err, is_first_window = torch.cat(per_window).double(), torch.cat(first)
     return Validation(

@@ -46,6 +46,7 @@ STRUCTURES = {
     "a token per marker, query": {"marker_dim": 12, "marker_tokens": True, "readout": "query"},
     "query": {"marker_dim": 12, "readout": "query"},
     "one marker chosen by the implicit features": {"marker_dim": 12, "marker_select": True},
+    "one marker, mixture": {"marker_dim": 12, "marker_select": True, "select_mixture": True},
 }
 
 
@@ -124,6 +125,62 @@ def test_marker_select_feeds_the_chosen_markers_row_alone() -> None:
     assert not torch.allclose(policy(state, moved, static, ego), chosen, atol=1e-4)
 
 
+def test_select_mixture_feeds_the_row_of_the_largest_weight() -> None:
+    """At run time the mixture's explicit token is the row of the gate's largest weight,
+    however little larger; on a tie (the gate at start) the mean of the rows."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(marker_dim=12, marker_select=True, select_mixture=True)
+    policy = Policy(cfg).eval()
+    state, explicit, static, ego, swapped = _two_markers(cfg)
+    out = policy(state, explicit, static, ego)
+    torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():  # 0.55 on the first marker: a blend would still mix in the other
+        policy.select.weight.zero_()
+        policy.select.bias.copy_(torch.tensor([0.2, 0.0]) / policy.SELECT_GAIN)
+    first = explicit.clone()
+    first[..., 6:12], first[..., 15:18] = 0.0, 0.0
+    chosen = policy(state, explicit, static, ego)
+    torch.testing.assert_close(policy(state, first, static, ego), chosen, atol=1e-5, rtol=1e-5)
+    alone = policy.act(state, policy.marker_rows(explicit)[:, :, :1], static, ego)
+    torch.testing.assert_close(alone, chosen, atol=1e-5, rtol=1e-5)
+
+
+def test_select_mixture_moves_the_gate_to_the_marker_that_predicts_the_action() -> None:
+    """In training L_policy is the gate's weighted sum of each marker's own error, so the
+    gate's gradient favours the marker whose row alone predicts the action better: the
+    experts' errors, not how the action network uses a blend."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(marker_dim=12, marker_select=True, select_mixture=True, dropout=0.0)
+    model = CivilModel(cfg, with_causal=False).train()  # no dropout: one output per row
+    t = cfg.window
+    state = torch.randn(4, t, cfg.state_dim) * 0.1 + model.state_mean
+    explicit = torch.randn(4, t, cfg.marker_dim)
+    static, ego = torch.randn(4, t, cfg.static_implicit_dim), torch.randn(4, t, cfg.ego_dim)
+    grasp = model.kinematics(state[..., :7])
+    outs, weights = model.policy.each_marker(
+        model.normalise_state(state, grasp),
+        model.explicit_input(explicit, state, grasp),
+        static,
+        ego,
+    )
+    assert outs.shape == (4, 2, cfg.policy_out_dim)
+    torch.testing.assert_close(weights, torch.full((4, 2), 0.5))  # the gate at start
+    target = outs[:, 0].detach()  # what the first marker's row alone gives
+    err = model.policy_error(state, explicit, static, ego, target)
+    alone = ((outs[:, 1].detach() - target) ** 2).mean(dim=-1)
+    torch.testing.assert_close(err, 0.5 * alone, atol=1e-5, rtol=1e-5)
+    err.sum().backward()
+    bias = model.policy.select.bias.grad
+    assert bias[0] < 0 < bias[1]  # descent raises the first marker's weight
+    # Evaluated (validation, run time), the error is that of the chosen row's action.
+    model.eval()
+    pred = model.policy_forward(state, explicit, static, ego)
+    torch.testing.assert_close(
+        model.policy_error(state, explicit, static, ego, target),
+        ((pred - target) ** 2).mean(dim=-1),
+    )
+
+
 def test_policy_structures_are_checked() -> None:
     with pytest.raises(ValueError, match="readout must be one of"):
         ModelConfig(readout="max")
@@ -131,10 +188,12 @@ def test_policy_structures_are_checked() -> None:
         ModelConfig(marker_dim=8, relative_markers=False, marker_tokens=True)
     with pytest.raises(ValueError, match="6 numbers per marker"):
         ModelConfig(marker_dim=8, relative_markers=False, marker_select=True)
+    with pytest.raises(ValueError, match="how marker_select learns"):
+        ModelConfig(marker_dim=12, select_mixture=True)
     with pytest.raises(ValueError, match="two structures"):
         ModelConfig(marker_dim=12, marker_tokens=True, marker_select=True)
     old = ModelConfig().to_dict()
-    for key in ("marker_tokens", "readout", "marker_select"):  # a checkpoint from before them
+    for key in ("marker_tokens", "readout", "marker_select", "select_mixture"):  # from before
         del old[key]
     assert ModelConfig.from_dict(old) == ModelConfig()
 
