@@ -88,5 +88,10 @@ def success_map() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
+def choice_cue() -> ModuleType:
+    return load_bench("choice_cue")
+
+
+@pytest.fixture(scope="module")
 def onpolicy_play() -> ModuleType:
     return load_bench("onpolicy_play")
