@@ -27,7 +27,8 @@ again instead of failing. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
 --first-window-weight``) and is recorded in the recipe; so are the play frames in each
 phase-1 batch for L_explicit (``--phase1-play-frames``, default the preset's; recorded
-when not 0).
+when not 0), and ``--marker-select blend|mixture``, the gate on the markers for every
+method (``civil-train --marker-select [--select-mixture]``).
 Reproductions side by side may share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
@@ -213,6 +214,14 @@ def check_recipe(out: Path, recipe: dict) -> str | None:
     return None
 
 
+# civil-train's options for reproduce's --marker-select
+SELECT_OPTIONS = {
+    None: (),
+    "blend": ("--marker-select",),
+    "mixture": ("--marker-select", "--select-mixture"),
+}
+
+
 def one_run(
     steps: Steps,
     run: Run,
@@ -223,6 +232,7 @@ def one_run(
     first_window_weight: float | None = None,
     retries: int = 0,
     phase1_play_frames: int | None = None,
+    marker_select: str | None = None,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -263,6 +273,7 @@ def one_run(
                 if phase1_play_frames is None
                 else ["--phase1-play-frames", str(phase1_play_frames)]
             ),
+            *SELECT_OPTIONS[marker_select],
         ],
     )
     ok = ok and steps.run(
@@ -452,6 +463,13 @@ def main(argv: list[str] | None = None) -> int:
         "that trains markers (civil-train --phase1-play-frames; recorded in the recipe)",
     )
     p.add_argument(
+        "--marker-select",
+        choices=("blend", "mixture"),
+        help="every method's explicit token holds one marker chosen by a gate on the implicit "
+        "features (civil-train --marker-select; mixture: and --select-mixture); one network "
+        "for all methods, as always (recorded in the recipe)",
+    )
+    p.add_argument(
         "--retries",
         type=int,
         default=3,
@@ -484,6 +502,8 @@ def main(argv: list[str] | None = None) -> int:
         recipe = {"epochs": epochs, "chunk": preset_cfg.chunk}
         if args.first_window_weight is not None:  # older folders' recipes lack it
             recipe["first_window_weight"] = args.first_window_weight
+        if args.marker_select is not None:
+            recipe["marker_select"] = args.marker_select
         if preset_cfg.phase1_play_frames:  # folders trained before phase 1 saw play lack it
             recipe["phase1_play_frames"] = preset_cfg.phase1_play_frames
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
@@ -525,6 +545,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.first_window_weight,
                     args.retries,
                     args.phase1_play_frames,
+                    args.marker_select,
                 )
                 is None
             )

@@ -185,6 +185,18 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, phase1_play_frames=24) is None
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --resume --phase1-play-frames 24")
+    assert (
+        reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, marker_select="mixture") is None
+    )
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert last.endswith("--no-progress --resume --marker-select --select-mixture")
+    gated = tmp_path / "gated"
+    argv = ["--out", str(gated), "--tasks", "stack", "--marker-select", "mixture", "--dry-run"]
+    assert reproduce.main(argv) == 0
+    assert json.loads((gated / "recipe.json").read_text())["marker_select"] == "mixture"
+    with pytest.raises(SystemExit) as exc:  # the same folder without the gate: refused
+        reproduce.main(["--out", str(gated), "--tasks", "stack", "--dry-run"])
+    assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
     with_play = tmp_path / "with-play"  # the preset's play frames, recorded
     assert reproduce.main(["--out", str(with_play), "--tasks", "pick", "--dry-run"]) == 0
     assert json.loads((with_play / "recipe.json").read_text())["phase1_play_frames"] == 24
