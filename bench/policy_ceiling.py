@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scripts
 
@@ -148,6 +149,13 @@ def main(argv: list[str] | None = None) -> int:
         "and feed the chosen marker's row alone",
     )
     p.add_argument(
+        "--select-target-weight",
+        type=float,
+        default=0.0,
+        help="with --marker-select, add this times the cross-entropy of the gate against each "
+        "demonstration's target slot to the loss (is the gate the part that fails to learn?)",
+    )
+    p.add_argument(
         "--select-gain",
         type=float,
         help="with --marker-select, the gain of its logits (default: the policy's, "
@@ -172,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(args.seed)
     frames = load_frames(args.data)
     task = frames.meta.task
+    if args.select_target_weight and not (args.marker_select and task != "pick"):
+        p.error("--select-target-weight needs --marker-select and a task with a choice")
     if args.target_only and task == "pick":
         p.error("--target-only: pick has one marker, there is no choice to take away")
     if args.target_only:
@@ -206,6 +216,12 @@ def main(argv: list[str] | None = None) -> int:
         carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
     )
     first = torch.from_numpy(first_frames(frames))
+    slot = torch.zeros(len(frames.state), dtype=torch.long)  # the target's, per frame
+    if task != "pick":
+        for (start, length), t in zip(
+            frames.episodes, targets_of_demos(args.data, frames.meta.marked), strict=True
+        ):
+            slot[start : start + length] = t
     implicit = torch.zeros(len(frames.state), cfg.static_implicit_dim)
     if task != "pick":
         for (start, length), on in zip(frames.episodes, light_of_demos(args.data), strict=True):
@@ -217,7 +233,13 @@ def main(argv: list[str] | None = None) -> int:
         last = torch.from_numpy(rows[:, -1])
         target = model.policy_target(frames.state[last], frames.actions[last])
         per_window = model.policy_error(frames.state[r], markers[r], implicit[r], zeros, target)
-        return first_weighted(per_window, first[last], first_weight)
+        out = first_weighted(per_window, first[last], first_weight)
+        if args.select_target_weight and model.training:
+            gate = model.policy.selection(implicit[last], zeros[:, -1])
+            out = out + args.select_target_weight * F.nll_loss(
+                gate.clamp_min(1e-8).log(), slot[last]
+            )
+        return out
 
     opt = torch.optim.AdamW(model.policy.parameters(), lr=1e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, args.epochs // 3), gamma=0.5)
@@ -314,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         "marker_tokens": cfg.marker_tokens,
         "marker_select": cfg.marker_select,
         "select_mixture": cfg.select_mixture,
+        "select_target_weight": args.select_target_weight,
         "select_gain": model.policy.SELECT_GAIN if cfg.marker_select else None,
         "readout": cfg.readout,
         "first_window_weight": args.first_window_weight,

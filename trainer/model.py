@@ -488,15 +488,21 @@ class CivilModel(nn.Module):
         if not (self.training and self.cfg.select_mixture):
             pred = self.policy_forward(state, explicit, static, ego)
             return ((pred.float() - target) ** 2).mean(dim=-1)
+        outs, weights = self.policy_experts(state, explicit, static, ego)
+        errors = ((outs.float() - target[:, None]) ** 2).mean(dim=-1)  # (B, m)
+        return (weights.float() * errors).sum(dim=-1)
+
+    def policy_experts(
+        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """select_mixture's experts from a raw state window: ``Policy.each_marker``."""
         grasp = self.kinematics(state[..., :7])
-        outs, weights = self.policy.each_marker(
+        return self.policy.each_marker(
             self.normalise_state(state, grasp),
             self.explicit_input(explicit, state, grasp),
             static,
             ego,
         )
-        errors = ((outs.float() - target[:, None]) ** 2).mean(dim=-1)  # (B, m)
-        return (weights.float() * errors).sum(dim=-1)
 
     def policy_target(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Raw states and actions (B, 8) -> what ``policy_forward`` is trained to give."""

@@ -156,13 +156,7 @@ def test_select_mixture_moves_the_gate_to_the_marker_that_predicts_the_action() 
     state = torch.randn(4, t, cfg.state_dim) * 0.1 + model.state_mean
     explicit = torch.randn(4, t, cfg.marker_dim)
     static, ego = torch.randn(4, t, cfg.static_implicit_dim), torch.randn(4, t, cfg.ego_dim)
-    grasp = model.kinematics(state[..., :7])
-    outs, weights = model.policy.each_marker(
-        model.normalise_state(state, grasp),
-        model.explicit_input(explicit, state, grasp),
-        static,
-        ego,
-    )
+    outs, weights = model.policy_experts(state, explicit, static, ego)
     assert outs.shape == (4, 2, cfg.policy_out_dim)
     torch.testing.assert_close(weights, torch.full((4, 2), 0.5))  # the gate at start
     target = outs[:, 0].detach()  # what the first marker's row alone gives
