@@ -143,6 +143,16 @@ def test_ceiling_reads_each_demonstrations_light(ceiling, tiny_light_dataset: Pa
     assert lights == [1.0 if on else -1.0 for on in truth] and len(lights) == 4
 
 
+def test_ceiling_supervises_only_a_gate_that_chooses(
+    ceiling, tiny_light_dataset: Path, capsys
+) -> None:
+    for extra in ([], ["--marker-tokens"]):  # no gate on the markers to supervise
+        with pytest.raises(SystemExit) as exc:
+            ceiling.main([str(tiny_light_dataset), "--select-target-weight", "1", *extra])
+        assert exc.value.code == 2
+        assert "--select-target-weight needs --marker-select" in capsys.readouterr().err
+
+
 def test_ceiling_can_leave_the_policy_no_choice(ceiling, tiny_light_dataset: Path) -> None:
     import torch
 
