@@ -37,7 +37,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scripts
 
@@ -52,7 +51,7 @@ from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, READOUTS, preset
 from civil.trainer.data import Normalisation, first_frames, load_frames, split_episodes, windows
 from civil.trainer.model import CivilModel, Policy
-from civil.trainer.train import first_weighted
+from civil.trainer.train import first_weighted, gate_loss, reached_markers
 
 
 def positions_only(markers: torch.Tensor) -> torch.Tensor:
@@ -152,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         "--select-target-weight",
         type=float,
         default=0.0,
-        help="with --marker-select, add this times the cross-entropy of the gate against each "
-        "demonstration's target slot to the loss (is the gate the part that fails to learn?)",
+        help="with --marker-select, add this times the cross-entropy of the gate against the "
+        "marker each demonstration reached (civil-train --select-target-weight)",
     )
     p.add_argument(
         "--select-gain",
@@ -216,12 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         carried_forward((frames.markers - model.marker_mean) / model.marker_std, frames.episodes)
     )
     first = torch.from_numpy(first_frames(frames))
-    slot = torch.zeros(len(frames.state), dtype=torch.long)  # the target's, per frame
-    if task != "pick":
-        for (start, length), t in zip(
-            frames.episodes, targets_of_demos(args.data, frames.meta.marked), strict=True
-        ):
-            slot[start : start + length] = t
+    reached = reached_markers(model, frames)  # the trainer's label: where each demo went
     implicit = torch.zeros(len(frames.state), cfg.static_implicit_dim)
     if task != "pick":
         for (start, length), on in zip(frames.episodes, light_of_demos(args.data), strict=True):
@@ -236,9 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         out = first_weighted(per_window, first[last], first_weight)
         if args.select_target_weight and model.training:
             gate = model.policy.selection(implicit[last], zeros[:, -1])
-            out = out + args.select_target_weight * F.nll_loss(
-                gate.clamp_min(1e-8).log(), slot[last]
-            )
+            out = out + args.select_target_weight * gate_loss(gate, reached[last])
         return out
 
     opt = torch.optim.AdamW(model.policy.parameters(), lr=1e-3, weight_decay=1e-4)

@@ -162,6 +162,12 @@ def build_parser() -> argparse.ArgumentParser:
         "markers and the chosen marker's row alone is fed (default: the preset's, no)",
     )
     p.add_argument(
+        "--select-target-weight",
+        type=float,
+        help="with --marker-select, the weight of the gate's cross-entropy against the marker "
+        "each demonstration reached (default: the preset's, 0)",
+    )
+    p.add_argument(
         "--readout",
         choices=READOUTS,
         help="what the action network reads: the mean of the last step's tokens, or a query "
@@ -257,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["phase2_policy_weight"] = args.phase2_policy_weight
         if args.first_window_weight is not None:
             overrides["first_window_weight"] = args.first_window_weight
+        if args.select_target_weight is not None:
+            overrides["select_target_weight"] = args.select_target_weight
         if args.precise_norm is not None:
             overrides["precise_norm"] = args.precise_norm
         if args.pooled is not None:

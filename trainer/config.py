@@ -268,6 +268,14 @@ class TrainConfig:
     # images. On light, at weight 1, the first step stayed at chance after 150 epochs
     # (RESULTS.md, tenth round).
     first_window_weight: float = 1.0
+    # With ModelConfig.marker_select: add to L_policy this times the cross-entropy of the
+    # gate (at each window's last step) against the marker the demonstration reached, the
+    # marked object the grasp point came closest to (from the markers and the robot's
+    # kinematics, which every demonstration records). Left to itself, the gate on light's
+    # ceiling settled on the other button, whose side mirrors the target's in the training
+    # scenes, blend or mixture; with this at 1 the ceiling reached 30/30 test scenes
+    # (RESULTS.md, twenty-fourth round). Only for the methods that train markers.
+    select_target_weight: float = 0.0
     # Play frames added to each phase-1 batch for L_explicit alone (0: phase 1 trains on
     # demonstrations only, as the paper's, and the paper preset). Play is recorded over the
     # test distribution's whole table; with f_psi supervised on demonstration frames only,
@@ -304,6 +312,19 @@ class TrainConfig:
         if not (math.isfinite(self.first_window_weight) and self.first_window_weight > 0):
             raise ValueError(
                 f"TrainConfig.first_window_weight must be a positive number, got {self.first_window_weight}"
+            )
+        if not (math.isfinite(self.select_target_weight) and self.select_target_weight >= 0):
+            raise ValueError(
+                f"TrainConfig.select_target_weight must be >= 0, got {self.select_target_weight}"
+            )
+        if self.select_target_weight and not self.model.marker_select:
+            raise ValueError(
+                "TrainConfig.select_target_weight trains marker_select's gate; it needs it"
+            )
+        if self.select_target_weight and not MethodSwitches.of(self.method).marker_loss:
+            raise ValueError(
+                f"TrainConfig.select_target_weight learns from the markers; method {self.method} "
+                "trains none"
             )
         if self.causal_loss not in CAUSAL_LOSSES:
             raise ValueError(

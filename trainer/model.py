@@ -455,12 +455,15 @@ class CivilModel(nn.Module):
             grasp = self.kinematics(state[..., :7])
         with torch.autocast(explicit.device.type, enabled=False):
             b = explicit.float() * self.marker_std + self.marker_mean
-            rot, shift = self.base_from_static[:3, :3], self.base_from_static[:3, 3]
-            rel = [
-                (b[..., 6 * i : 6 * i + 3] @ rot.T + shift - grasp) / RELATIVE_SCALE_M
-                for i in range(self.cfg.markers)
-            ]
-            return torch.cat([explicit.float(), *rel], dim=-1)
+            rel = (self.marker_positions(b) - grasp[..., None, :]) / RELATIVE_SCALE_M
+            return torch.cat([explicit.float(), rel.flatten(-2)], dim=-1)
+
+    def marker_positions(self, readings: torch.Tensor) -> torch.Tensor:
+        """Raw marker readings (..., 6m) -> each marked object's position in the robot's
+        frame (..., m, 3), through the static camera's pose."""
+        rot, shift = self.base_from_static[:3, :3], self.base_from_static[:3, 3]
+        at = readings.reshape(*readings.shape[:-1], self.cfg.markers, 6)[..., :3]
+        return at @ rot.T + shift
 
     def policy_forward(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor

@@ -176,6 +176,8 @@ class Phase1(nn.Module):
         detach_explicit: bool = False,
         is_first: np.ndarray | None = None,
         first_weight: float = 1.0,
+        reached: torch.Tensor | None = None,
+        gate_weight: float = 0.0,
     ) -> None:
         super().__init__()
         self.model = model
@@ -183,6 +185,8 @@ class Phase1(nn.Module):
         self.detach_explicit = detach_explicit
         self.is_first = is_first
         self.first_weight = first_weight
+        self.reached = reached
+        self.gate_weight = gate_weight
 
     def forward(
         self,
@@ -206,6 +210,10 @@ class Phase1(nn.Module):
         else:
             first = torch.from_numpy(self.is_first[batch.targets])
         l_policy = first_weighted(per_window, first, self.first_weight)
+        if self.gate_weight:  # marker_select's gate, taught the marker each demo reached
+            at = w[:, -1]
+            gate = m.policy.selection(implicit[at], ego_f[at])
+            l_policy = l_policy + self.gate_weight * gate_loss(gate, self.reached[last])
         l_first = (
             per_window[first].mean().detach()
             if first.any()
@@ -214,6 +222,32 @@ class Phase1(nn.Module):
         seen = batch.frames if extra is None else np.concatenate([batch.frames, extra])
         l_explicit = explicit_loss(m, explicit_all, frames.markers[torch.from_numpy(seen)])
         return l_policy, l_explicit if self.marker_loss else l_explicit.detach() * 0, l_first
+
+
+def reached_markers(model: CivilModel, frames: Frames) -> torch.Tensor:
+    """(F,) per frame of each demonstration: the marker slot of the marked object that
+    the grasp point came closest to over the demonstration (-1 on play frames and where no
+    marker was ever seen): what select_target_weight teaches the gate."""
+    out = torch.full((len(frames.state),), -1, dtype=torch.long)
+    with torch.no_grad():
+        for start, length in frames.episodes:
+            rows = slice(start, start + length)
+            at = model.marker_positions(frames.markers[rows].float())  # (L, m, 3), NaN unseen
+            grasp = model.kinematics(frames.state[rows, :7].float())  # (L, 3)
+            closest = torch.nan_to_num((at - grasp[:, None]).norm(dim=-1), nan=float("inf"))
+            closest = closest.amin(dim=0)
+            if torch.isfinite(closest).any():
+                out[rows] = int(closest.argmin())
+    return out
+
+
+def gate_loss(gate: torch.Tensor, reached: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of marker_select's weights (B, m) against the reached slots (B,),
+    over the windows that have one."""
+    known = reached >= 0
+    if not known.any():
+        return gate.sum() * 0.0
+    return F.nll_loss(gate[known].float().clamp_min(1e-8).log(), reached[known])
 
 
 def marked_play_frames(frames: Frames) -> np.ndarray:
@@ -781,6 +815,8 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             run.config.detach_explicit and sw.marker_loss,
             first_frames(run.frames),
             run.config.first_window_weight,
+            reached_markers(model, run.frames) if run.config.select_target_weight else None,
+            run.config.select_target_weight,
         )
     )
     params = list(model.encoders.parameters()) + list(model.policy.parameters())

@@ -767,3 +767,71 @@ def test_civil_train_passes_marker_select_to_the_model(tmp_path: Path, capsys) -
     assert err.count("\n") == 1 and "two structures" in err
     assert main([*argv, "--marker-select"]) == 2  # the structure is fine; the data is missing
     assert "no such dataset" in capsys.readouterr().err
+
+
+def test_each_demonstration_reached_its_target_marker(tiny_light_dataset: Path) -> None:
+    """The marker a demonstration reached (the marked object its grasp point came closest
+    to) is the scenario's target on every demonstration; play frames have none."""
+    import json
+
+    from civil.sim_robot.dataset import Dataset
+    from civil.trainer.data import Normalisation
+    from civil.trainer.train import reached_markers
+
+    frames = load_frames(tiny_light_dataset)
+    cfg = replace(tiny("civil").model, marker_dim=frames.meta.marker_dim, marker_select=True)
+    model = CivilModel(cfg, with_causal=False)
+    Normalisation.fit(frames, list(range(len(frames.episodes)))).load_into(model)
+    reached = reached_markers(model, frames)
+    with Dataset(tiny_light_dataset) as ds:
+        scenarios = [json.loads(ds.group(n).attrs["scenario"]) for n in ds.names()]
+    targets = [s["marked"].index(s["target"]) for s in scenarios]
+    assert sorted(set(targets)) == [0, 1]  # both buttons are targets somewhere
+    for (start, length), target in zip(frames.episodes, targets, strict=True):
+        assert (reached[start : start + length] == target).all()
+    for start, length in frames.play:
+        assert (reached[start : start + length] == -1).all()
+
+
+def test_the_gate_term_adds_its_cross_entropy_to_l_policy(tiny_light_dataset: Path) -> None:
+    from civil.trainer.data import Normalisation, make_batch
+    from civil.trainer.train import Phase1, gate_loss, reached_markers
+
+    frames = load_frames(tiny_light_dataset)
+    cfg = tiny("civil")
+    model_cfg = replace(
+        cfg.model, marker_dim=frames.meta.marker_dim, marker_select=True, select_mixture=True
+    )
+    model = CivilModel(model_cfg, with_causal=False).eval()  # no dropout: the same twice
+    Normalisation.fit(frames, [0, 1, 2]).load_into(model)
+    with torch.no_grad():  # a gate that leans, so that the term differs between demos
+        torch.nn.init.normal_(model.policy.select.weight, std=0.1)
+    reached = reached_markers(model, frames)
+    batch = make_batch(np.concatenate([windows(frames, [e], 2)[:4] for e in range(4)]))
+    idx = torch.from_numpy(batch.frames)
+    static, ego = frames.static[idx], frames.ego[idx]
+    with torch.no_grad():
+        plain = Phase1(model, True)(static, ego, batch, frames)[0]
+        taught = Phase1(model, True, reached=reached, gate_weight=2.0)(static, ego, batch, frames)[
+            0
+        ]
+        _, implicit, ego_f = model.encoders(static, ego)
+        at = torch.from_numpy(batch.windows[:, -1])
+        gate = model.policy.selection(implicit[at], ego_f[at])
+    expected = gate_loss(gate, reached[torch.from_numpy(batch.targets)])
+    assert float(expected) > 0.1
+    assert float(taught - plain) == pytest.approx(2.0 * float(expected), rel=1e-4)
+    # Windows without a reached marker count for nothing; none at all gives 0, not NaN.
+    none = torch.full((len(gate),), -1, dtype=torch.long)
+    assert float(gate_loss(gate, none)) == 0.0
+
+
+def test_the_gate_term_needs_a_gate_and_markers() -> None:
+    gated = {"marker_dim": 12, "marker_select": True}
+    with pytest.raises(ValueError, match="trains marker_select's gate; it needs it"):
+        preset("fast", "civil", marker_dim=12, select_target_weight=1.0)
+    with pytest.raises(ValueError, match="method bc trains none"):
+        preset("fast", "bc", **gated, select_target_weight=1.0)
+    with pytest.raises(ValueError, match="select_target_weight must be >= 0"):
+        preset("fast", "civil", **gated, select_target_weight=-1.0)
+    assert preset("fast", "explicit", **gated, select_target_weight=1.0).select_target_weight == 1.0
