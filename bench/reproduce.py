@@ -56,7 +56,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from civil.sim_robot.collect import SUCCESS_TAIL
-from civil.trainer.config import TrainConfig
+from civil.trainer.config import MethodSwitches, TrainConfig
 from civil.trainer.state import StateError, load_state, state_path
 
 METHODS = ("civil", "bc", "explicit", "implicit")
@@ -233,6 +233,7 @@ def one_run(
     retries: int = 0,
     phase1_play_frames: int | None = None,
     marker_select: str | None = None,
+    select_target_weight: float | None = None,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -274,6 +275,11 @@ def one_run(
                 else ["--phase1-play-frames", str(phase1_play_frames)]
             ),
             *SELECT_OPTIONS[marker_select],
+            *(
+                ["--select-target-weight", str(select_target_weight)]
+                if select_target_weight is not None and MethodSwitches.of(run.method).marker_loss
+                else []
+            ),
         ],
     )
     ok = ok and steps.run(
@@ -470,6 +476,13 @@ def main(argv: list[str] | None = None) -> int:
         "for all methods, as always (recorded in the recipe)",
     )
     p.add_argument(
+        "--select-target-weight",
+        type=float,
+        help="with --marker-select, the weight of the gate's cross-entropy against the marker "
+        "each demonstration reached, for the methods that train markers (civil, explicit; "
+        "civil-train --select-target-weight; recorded in the recipe)",
+    )
+    p.add_argument(
         "--retries",
         type=int,
         default=3,
@@ -487,6 +500,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--threads must be >= 1")
     if args.retries < 0:
         p.error("--retries must be >= 0")
+    if args.select_target_weight is not None and (
+        args.marker_select is None or not args.select_target_weight >= 0
+    ):
+        p.error("--select-target-weight must be >= 0 and needs --marker-select")
     given = {
         k: getattr(args, k)
         for k in ("first_window_weight", "phase1_play_frames")
@@ -504,6 +521,8 @@ def main(argv: list[str] | None = None) -> int:
             recipe["first_window_weight"] = args.first_window_weight
         if args.marker_select is not None:
             recipe["marker_select"] = args.marker_select
+        if args.select_target_weight is not None:
+            recipe["select_target_weight"] = args.select_target_weight
         if preset_cfg.phase1_play_frames:  # folders trained before phase 1 saw play lack it
             recipe["phase1_play_frames"] = preset_cfg.phase1_play_frames
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
@@ -546,6 +565,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.retries,
                     args.phase1_play_frames,
                     args.marker_select,
+                    args.select_target_weight,
                 )
                 is None
             )

@@ -200,6 +200,18 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     )
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --resume --marker-select --select-mixture")
+    bc = reproduce.Run("stack", 40, 0, "bc")  # the gate's label only where markers train
+    for method_run, taught in (
+        (bc, False),
+        (reproduce.Run("stack", 40, 0, "civil"), True),
+    ):
+        kw = {"marker_select": "mixture", "select_target_weight": 1.0}
+        assert reproduce.one_run(steps, method_run, tmp_path / "data.hdf5", 50, **kw) is None
+        last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+        assert last.endswith("--select-target-weight 1.0") == taught, last
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(tmp_path / "x"), "--select-target-weight", "1", "--dry-run"])
+    assert exc.value.code == 2 and "needs --marker-select" in capsys.readouterr().err
     gated = tmp_path / "gated"
     argv = ["--out", str(gated), "--tasks", "stack", "--marker-select", "mixture", "--dry-run"]
     assert reproduce.main(argv) == 0
