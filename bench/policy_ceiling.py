@@ -54,6 +54,19 @@ from civil.trainer.model import CivilModel, Policy
 from civil.trainer.train import first_weighted, gate_loss, reached_markers
 
 
+def pooled_marker_norm(frames, episodes: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The marker statistics (mean, std), each (6m,), of all slots pooled per number."""
+    idx = torch.from_numpy(
+        np.concatenate([np.arange(s, s + n) for s, n in (frames.episodes[e] for e in episodes)])
+    )
+    rows = frames.markers[idx].reshape(len(idx), -1, 6)
+    m = rows.shape[1]
+    rows = rows.reshape(-1, 6)
+    rows = rows[~torch.isnan(rows).any(dim=1)]
+    mean, std = rows.mean(0), rows.std(0).clamp_min(1e-3)
+    return mean.repeat(m), std.repeat(m)
+
+
 def positions_only(markers: torch.Tensor) -> torch.Tensor:
     """Normalised marker readings with the rotations zeroed (positions only)."""
     out = markers.clone()
@@ -155,6 +168,12 @@ def main(argv: list[str] | None = None) -> int:
         "marker each demonstration reached (civil-train --select-target-weight)",
     )
     p.add_argument(
+        "--shared-marker-norm",
+        action="store_true",
+        help="normalise every marker slot with the statistics of all slots pooled, so one "
+        "position reads the same in either slot (with --marker-select: one mapping to learn)",
+    )
+    p.add_argument(
         "--select-gain",
         type=float,
         help="with --marker-select, the gain of its logits (default: the policy's, "
@@ -209,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     norm = Normalisation.fit(frames, train_eps)
     model = CivilModel(cfg, with_causal=False)
     norm.load_into(model)
+    if args.shared_marker_norm:
+        pooled = pooled_marker_norm(frames, train_eps)
+        model.marker_mean.copy_(pooled[0])
+        model.marker_std.copy_(pooled[1])
     if args.select_gain is not None:
         model.policy.SELECT_GAIN = args.select_gain
     markers = positions_only(
@@ -329,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         "marker_select": cfg.marker_select,
         "select_mixture": cfg.select_mixture,
         "select_target_weight": args.select_target_weight,
+        "shared_marker_norm": args.shared_marker_norm,
         "select_gain": model.policy.SELECT_GAIN if cfg.marker_select else None,
         "readout": cfg.readout,
         "first_window_weight": args.first_window_weight,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -141,6 +142,22 @@ def test_ceiling_reads_each_demonstrations_light(ceiling, tiny_light_dataset: Pa
     with Dataset(tiny_light_dataset) as ds:
         truth = [json.loads(ds.group(n).attrs["scenario"])["light_on"] for n in ds.names()]
     assert lights == [1.0 if on else -1.0 for on in truth] and len(lights) == 4
+
+
+def test_ceiling_can_pool_the_marker_slots_statistics(ceiling) -> None:
+    import torch
+
+    nan = float("nan")
+    slot0 = [[0.0] * 6, [2.0] * 6, [nan] * 6]
+    slot1 = [[4.0] * 6, [6.0] * 6, [8.0] * 6]
+    markers = torch.tensor([a + b for a, b in zip(slot0, slot1, strict=True)])
+    frames = SimpleNamespace(markers=markers, episodes=[(0, 2), (2, 1)])
+    mean, std = ceiling.pooled_marker_norm(frames, [0, 1])
+    pooled = torch.tensor([0.0, 2.0, 4.0, 6.0, 8.0])  # the unseen reading left out
+    assert torch.allclose(mean, torch.full((12,), float(pooled.mean())))
+    assert torch.allclose(std, torch.full((12,), float(pooled.std())))
+    mean, _ = ceiling.pooled_marker_norm(frames, [0])  # the first episode's frames only
+    assert torch.allclose(mean, torch.full((12,), 3.0))
 
 
 def test_ceiling_supervises_only_a_gate_that_chooses(
