@@ -5,7 +5,8 @@ ground-truth positions as its explicit features.
     python bench/policy_ceiling.py DATA.hdf5 [--epochs 100] [--no-grasp-point]
                                    [--history 4] [--episodes 10] [--json]
                                    [--marker-tokens] [--readout mean|query] [--marker-select]
-                                   [--select-mixture]
+                                   [--select-mixture] [--select-target-weight W]
+                                   [--shared-marker-norm]
                                    [--first-window-weight W] [--target-only]
 
 What it answers: with perfect features, how often does the policy succeed? Whatever the
