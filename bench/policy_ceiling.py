@@ -50,16 +50,21 @@ from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, READOUTS, preset
-from civil.trainer.data import Normalisation, first_frames, load_frames, split_episodes, windows
+from civil.trainer.data import (
+    Normalisation,
+    episode_frames,
+    first_frames,
+    load_frames,
+    split_episodes,
+    windows,
+)
 from civil.trainer.model import CivilModel, Policy
 from civil.trainer.train import first_weighted, gate_loss, reached_markers
 
 
 def pooled_marker_norm(frames, episodes: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
     """The marker statistics (mean, std), each (6m,), of all slots pooled per number."""
-    idx = torch.from_numpy(
-        np.concatenate([np.arange(s, s + n) for s, n in (frames.episodes[e] for e in episodes)])
-    )
+    idx = torch.from_numpy(episode_frames(frames.episodes, episodes))
     rows = frames.markers[idx].reshape(len(idx), -1, 6)
     m = rows.shape[1]
     rows = rows.reshape(-1, 6)

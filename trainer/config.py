@@ -106,9 +106,9 @@ class ModelConfig:
     # row alone and weighs each one's squared error by the gate (at the window's last step),
     # so the gate moves towards the marker whose row predicts the action best; at run time
     # (and in validation) the explicit token holds the row of the gate's largest weight.
-    # A blend moves the gate by how the action network uses the blended position; on
-    # light's training scenes, where the other button's side mirrors the target's, that
-    # settled it on the wrong button (docs/RESULTS.md, twenty-fourth round).
+    # On light's ceiling neither way found the target by itself: both settled the gate on
+    # the other button, whose side mirrors the target's in the training scenes; that takes
+    # TrainConfig.select_target_weight (docs/RESULTS.md, twenty-fourth round).
     select_mixture: bool = False
 
     def __post_init__(self) -> None:
@@ -321,7 +321,7 @@ class TrainConfig:
             raise ValueError(
                 "TrainConfig.select_target_weight trains marker_select's gate; it needs it"
             )
-        if self.select_target_weight and not MethodSwitches.of(self.method).marker_loss:
+        if self.select_target_weight and not self.switches.marker_loss:
             raise ValueError(
                 f"TrainConfig.select_target_weight learns from the markers; method {self.method} "
                 "trains none"
