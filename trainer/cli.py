@@ -350,6 +350,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{args.out}: {config.method}/{config.preset}, {result.seconds:.0f} s, kept epoch"
                 f" {h['epoch'][kept]} (phase {h['phase'][kept]}): validation action MSE"
                 f" {h['val_action_mse'][kept]:.4f}, first windows {h['val_policy_first'][kept]:.4f}"
+                + (
+                    f", gate on the reached marker {gate:.0%}"
+                    if math.isfinite(gate := h["val_gate_accuracy"][kept])
+                    else ""
+                )
             )
         if distributed:
             torch.distributed.destroy_process_group()

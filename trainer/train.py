@@ -80,11 +80,16 @@ class History:
     # Phase 2: L_causal + L_explicit on the validation episodes' frames (NaN in phase 1).
     val_causal: list[float] = field(default_factory=list)
     val_select: list[float] = field(default_factory=list)  # what the phase chose its epoch by
+    # marker_select's gate: its choice's share of the validation windows whose
+    # demonstration reached a marker (NaN without the gate or markers).
+    val_gate_accuracy: list[float] = field(default_factory=list)
     seconds: list[float] = field(default_factory=list)
 
     @classmethod
     def from_dict(cls, d: dict[str, list[float]]) -> History:
-        return cls(**{k: list(d.get(k, [])) for k in cls.__dataclass_fields__})
+        """A recorded history; a column it lacks (one newer than the record) reads NaN."""
+        rows = len(d.get("epoch", []))
+        return cls(**{k: list(d.get(k, [float("nan")] * rows)) for k in cls.__dataclass_fields__})
 
     def add(self, **row: float) -> None:
         for k, v in row.items():
@@ -397,6 +402,7 @@ class Validation:
     action_mse: float  # every window alike
     first_mse: float  # the demonstrations' first windows alone
     objective: float  # weighted as L_policy (first windows by first_weight): chooses the epoch
+    gate_accuracy: float = float("nan")  # marker_select's argmax on the reached marker
 
 
 @torch.no_grad()
@@ -408,9 +414,13 @@ def validate(
     use_mask: bool,
     bf16: bool,
     first_weight: float = 1.0,
+    reached: torch.Tensor | None = None,
 ) -> Validation:
     """The action MSE on ``episodes``, all windows and first windows, and the objective
-    L_policy trains (which equals the action MSE at a first-window weight of 1)."""
+    L_policy trains (which equals the action MSE at a first-window weight of 1). With
+    ``reached`` (see ``reached_markers``) and marker_select's gate, also the share of the
+    windows with a reached marker whose gate, at the window's last step, puts its largest
+    weight on that marker."""
     nan = float("nan")
     if not episodes:
         return Validation(nan, nan, nan)
@@ -419,6 +429,8 @@ def validate(
     is_first = first_frames(frames)
     per_window = []
     first = []
+    hits, labelled = 0, 0
+    gated = reached is not None and model.policy.select is not None
     for i in range(0, len(rows), 256):
         batch = make_batch(rows[i : i + 256])
         s, e = _images(frames, batch.frames, use_mask)
@@ -432,11 +444,18 @@ def validate(
             model.policy_error(state, ex.float()[w], im.float()[w], eg.float()[w], target)
         )
         first.append(torch.from_numpy(is_first[batch.targets]))
+        if gated:
+            at, label = w[:, -1], reached[last]
+            choice = model.policy.selection(im.float()[at], eg.float()[at]).argmax(dim=-1)
+            known = label >= 0
+            hits += int((choice[known] == label[known]).sum())
+            labelled += int(known.sum())
     err, is_first_window = torch.cat(per_window).double(), torch.cat(first)
     return Validation(
         action_mse=float(err.mean()),
         first_mse=float(err[is_first_window].mean()) if is_first_window.any() else nan,
         objective=float(first_weighted(err, is_first_window, first_weight)),
+        gate_accuracy=hits / labelled if labelled else nan,
     )
 
 
@@ -641,6 +660,16 @@ class _Run:
     state: Path | None = None  # where the state is written after every epoch
     data_id: dict[str, Any] = field(default_factory=dict)
     resumed: TrainingState | None = None  # the state this training went on from
+    _reached: torch.Tensor | None = field(default=None, init=False, repr=False)
+
+    def reached(self, model: CivilModel) -> torch.Tensor | None:
+        """``reached_markers`` of the frames (computed once) where ``model`` has marker_select's
+        gate and the method trains markers; None elsewhere."""
+        if model.policy.select is None or not self.config.switches.marker_loss:
+            return None
+        if self._reached is None:
+            self._reached = reached_markers(model, self.frames)
+        return self._reached
 
     def resume(
         self,
@@ -715,6 +744,7 @@ class _Run:
             use_mask,
             self.config.bf16,
             self.config.first_window_weight,
+            self.reached(model),
         )
         return Validation(*(_mean_across_ranks(x) for x in astuple(v)))
 
@@ -752,6 +782,7 @@ class _Run:
             val_policy=val.objective,
             val_causal=val_causal,
             val_select=score,
+            val_gate_accuracy=val.gate_accuracy,
             seconds=time.perf_counter() - self.t0,
             **losses,
         )
@@ -815,7 +846,7 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             run.config.detach_explicit and sw.marker_loss,
             first_frames(run.frames),
             run.config.first_window_weight,
-            reached_markers(model, run.frames) if run.config.select_target_weight else None,
+            run.reached(model) if run.config.select_target_weight else None,
             run.config.select_target_weight,
         )
     )

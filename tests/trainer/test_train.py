@@ -835,3 +835,41 @@ def test_the_gate_term_needs_a_gate_and_markers() -> None:
     with pytest.raises(ValueError, match="select_target_weight must be >= 0"):
         preset("fast", "civil", **gated, select_target_weight=-1.0)
     assert preset("fast", "explicit", **gated, select_target_weight=1.0).select_target_weight == 1.0
+
+
+def test_validation_reports_the_share_of_windows_where_the_gate_chose_the_reached_marker(
+    tiny_light_dataset: Path,
+) -> None:
+    from civil.trainer.train import History, reached_markers, validate
+
+    frames = load_frames(tiny_light_dataset)
+    episodes = list(range(len(frames.episodes)))
+    cfg = replace(tiny("civil").model, marker_dim=frames.meta.marker_dim, marker_select=True)
+    model = CivilModel(cfg, with_causal=False)
+    Normalisation.fit(frames, episodes).load_into(model)
+    reached = reached_markers(model, frames)
+    last = torch.from_numpy(windows(frames, episodes, cfg.history)[:, -1])
+    on_first = float((reached[last] == 0).double().mean())
+    assert 0.0 < on_first < 1.0  # both buttons are reached somewhere
+    shares = []
+    for bias in ([1.0, -1.0], [-1.0, 1.0]):  # a gate that always picks the first, the second
+        with torch.no_grad():
+            model.policy.select.bias.copy_(torch.tensor(bias))
+        v = validate(model, frames, episodes, model.encoders, False, False, 1.0, reached)
+        shares.append(v.gate_accuracy)
+    assert shares[0] == pytest.approx(on_first)
+    assert shares[1] == pytest.approx(1.0 - on_first)
+    without = validate(model, frames, episodes, model.encoders, False, False, 1.0)
+    assert np.isnan(without.gate_accuracy) and np.isfinite(without.action_mse)
+    ungated = CivilModel(replace(cfg, marker_select=False), with_causal=False)
+    Normalisation.fit(frames, episodes).load_into(ungated)
+    v = validate(ungated, frames, episodes, ungated.encoders, False, False, 1.0, reached)
+    assert np.isnan(v.gate_accuracy)
+    # A training with the gate records it per epoch; a history from before the column reads
+    # NaN there, so an older state resumes.
+    config = replace(tiny("civil", epochs=1, phase2=0), model=cfg, select_target_weight=1.0)
+    h = train(tiny_light_dataset, config).history
+    assert len(h["val_gate_accuracy"]) == 1 and 0.0 <= h["val_gate_accuracy"][0] <= 1.0
+    old = {k: v for k, v in h.items() if k != "val_gate_accuracy"}
+    again = History.from_dict(old)
+    assert np.isnan(again.val_gate_accuracy).all() and again.epoch == h["epoch"]
