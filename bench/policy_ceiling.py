@@ -51,6 +51,7 @@ from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose
 from civil.trainer.config import ACTION_SPACES, READOUTS, preset
 from civil.trainer.data import (
+    MIN_STD,
     Normalisation,
     episode_frames,
     first_frames,
@@ -69,7 +70,7 @@ def pooled_marker_norm(frames, episodes: list[int]) -> tuple[torch.Tensor, torch
     m = rows.shape[1]
     rows = rows.reshape(-1, 6)
     rows = rows[~torch.isnan(rows).any(dim=1)]
-    mean, std = rows.mean(0), rows.std(0).clamp_min(1e-3)
+    mean, std = rows.mean(0), rows.std(0).clamp_min(MIN_STD)
     return mean.repeat(m), std.repeat(m)
 
 

@@ -823,10 +823,11 @@ def _phase1_of(
             "the checkpoint was not trained on this dataset's episodes "
             f"(task {ck.meta.get('task')!r}, not {task!r}, or another split)"
         )
-    phases = ck.history["phase"]
-    for k in history.__dict__:
-        column = ck.history.get(k, [float("nan")] * len(phases))  # older checkpoints
-        getattr(history, k).extend(x for x, ph in zip(column, phases, strict=True) if ph == 1)
+    recorded = History.from_dict(ck.history)  # an older checkpoint's missing columns: NaN
+    for k, column in recorded.__dict__.items():
+        getattr(history, k).extend(
+            x for x, ph in zip(column, recorded.phase, strict=True) if ph == 1
+        )
     model = ck.model
     if config.bf16:
         model = model.to(memory_format=torch.channels_last)
