@@ -27,8 +27,10 @@ again instead of failing. ``--first-window-weight`` weighs
 each demonstration's first window in L_policy for every method (``civil-train
 --first-window-weight``) and is recorded in the recipe; so are the play frames in each
 phase-1 batch for L_explicit (``--phase1-play-frames``, default the preset's; recorded
-when not 0), and ``--marker-select blend|mixture``, the gate on the markers for every
-method (``civil-train --marker-select [--select-mixture]``).
+when not 0), and ``--marker-select off|blend|mixture``, the gate on the markers for
+every method (``civil-train --[no-]marker-select [--[no-]select-mixture]``); left out,
+each method gets its preset's: the fast preset's taught mixture for civil and explicit,
+none for bc and implicit.
 Reproductions side by side may share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
@@ -216,8 +218,9 @@ def check_recipe(out: Path, recipe: dict) -> str | None:
 
 # civil-train's options for reproduce's --marker-select
 SELECT_OPTIONS = {
-    None: (),
-    "blend": ("--marker-select",),
+    None: (),  # the preset's
+    "off": ("--no-marker-select",),
+    "blend": ("--marker-select", "--no-select-mixture"),
     "mixture": ("--marker-select", "--select-mixture"),
 }
 
@@ -470,16 +473,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--marker-select",
-        choices=("blend", "mixture"),
+        choices=("off", "blend", "mixture"),
         help="every method's explicit token holds one marker chosen by a gate on the implicit "
-        "features (civil-train --marker-select; mixture: and --select-mixture); one network "
-        "for all methods, as always (recorded in the recipe)",
+        "features (civil-train --marker-select; mixture: and --select-mixture), or none "
+        "(off); one network for all methods (recorded in the recipe). Default: each "
+        "method's preset's (fast: the taught mixture for civil and explicit, none for bc "
+        "and implicit)",
     )
     p.add_argument(
         "--select-target-weight",
         type=float,
-        help="with --marker-select, the weight of the gate's cross-entropy against the marker "
-        "each demonstration reached, for the methods that train markers (civil, explicit; "
+        help="the weight of the gate's cross-entropy against the marker each demonstration "
+        "reached, for the methods that train markers (civil, explicit; default the preset's; "
         "civil-train --select-target-weight; recorded in the recipe)",
     )
     p.add_argument(
@@ -501,9 +506,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.retries < 0:
         p.error("--retries must be >= 0")
     if args.select_target_weight is not None and (
-        args.marker_select is None or not args.select_target_weight >= 0
+        args.marker_select == "off" or not args.select_target_weight >= 0
     ):
-        p.error("--select-target-weight must be >= 0 and needs --marker-select")
+        p.error(
+            "--select-target-weight must be >= 0 and teaches a gate: not with --marker-select off"
+        )
     given = {
         k: getattr(args, k)
         for k in ("first_window_weight", "phase1_play_frames")

@@ -153,19 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--marker-select",
         action=argparse.BooleanOptionalAction,
         help="whether the explicit token holds one marker's reading, chosen by a softmax over "
-        "the markers computed from the implicit features (default: the preset's, no)",
+        "the markers computed from the implicit features (default: the preset's; fast: yes "
+        "for civil and explicit, no for bc and implicit; --no-marker-select also turns off "
+        "what teaches the gate)",
     )
     p.add_argument(
         "--select-mixture",
         action=argparse.BooleanOptionalAction,
         help="with --marker-select, whether its gate learns as a mixture of experts over the "
-        "markers and the chosen marker's row alone is fed (default: the preset's, no)",
+        "markers and the chosen marker's row alone is fed (default: the preset's; fast: yes "
+        "with the gate)",
     )
     p.add_argument(
         "--select-target-weight",
         type=float,
         help="with --marker-select, the weight of the gate's cross-entropy against the marker "
-        "each demonstration reached (default: the preset's, 0)",
+        "each demonstration reached (default: the preset's; fast: 1 with the gate)",
     )
     p.add_argument(
         "--readout",

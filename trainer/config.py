@@ -100,6 +100,7 @@ class ModelConfig:
     # implicit features (static and ego). Where the light names the object that matters,
     # the choice is then a gate on the markers and the position reaches the action network
     # as it would with the one marker only, rather than a routing the MLPs must learn.
+    # With one marker there is nothing to choose: no gate, the plain token (``gated``).
     marker_select: bool = False
     # How marker_select's gate learns. Off: the blend above, in training and at run time.
     # On: a mixture of experts over the markers. Training runs the policy on each marker's
@@ -172,6 +173,11 @@ class ModelConfig:
     def explicit_input_dim(self) -> int:
         """The policy's explicit input per step: phi_explicit, then the relative positions."""
         return self.marker_dim + (3 * self.markers if self.relative_markers else 0)
+
+    @property
+    def gated(self) -> bool:
+        """Whether the policy has marker_select's gate: asked for, and a choice to make."""
+        return self.marker_select and self.markers > 1
 
     @property
     def explicit_token_dim(self) -> int:
@@ -362,9 +368,29 @@ class TrainConfig:
 
 
 def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
-    """The ``fast`` (2-core CPU, minutes) or ``paper`` (the paper's recipe) configuration."""
+    """The ``fast`` (2-core CPU, minutes) or ``paper`` (the paper's recipe) configuration.
+
+    The fast preset gives the methods that train markers (civil, explicit) marker_select's
+    gate as a mixture, taught the marker each demonstration reached: on light (seeds 0 and
+    1) CIVIL went from 0.10 to 0.84-0.86 on test scenes with it and on stack from BC's 0.00
+    to 0.38 (docs/RESULTS.md, twenty-fifth to twenty-seventh rounds). Turning the gate off
+    (``marker_select=False``, or asking for ``marker_tokens``) turns off what teaches it,
+    unless that is set too. On pick's
+    one marker the gate has nothing to choose and the policy is the plain one.
+    """
     if name == "fast":
         cfg = TrainConfig(method=method, preset="fast")
+        if MethodSwitches.of(method).marker_loss:
+            cfg = replace(
+                cfg,
+                model=replace(cfg.model, marker_select=True, select_mixture=True),
+                select_target_weight=1.0,
+            )
+            if overrides.get("marker_tokens") and "marker_select" not in overrides:
+                overrides["marker_select"] = False  # a token per marker is the other structure
+            if overrides.get("marker_select") is False:
+                overrides.setdefault("select_mixture", False)
+                overrides.setdefault("select_target_weight", 0.0)
     elif name == "paper":
         cfg = TrainConfig(
             method=method,
@@ -393,6 +419,6 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
     model_overrides = {
         k: overrides.pop(k) for k in list(overrides) if k in ModelConfig.__dataclass_fields__
     }
-    if model_overrides:
-        cfg = replace(cfg, model=replace(cfg.model, **model_overrides))
+    if model_overrides:  # with the training's, in one go: each is checked against the other
+        overrides["model"] = replace(cfg.model, **model_overrides)
     return replace(cfg, **overrides) if overrides else cfg

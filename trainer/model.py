@@ -275,8 +275,8 @@ class Policy(nn.Module):
         self.markers = cfg.markers
         self.marker_tokens = cfg.marker_tokens
         self.select = None
-        self.mixture = cfg.select_mixture
-        if cfg.marker_select:  # starts at the mean of the markers
+        self.mixture = cfg.gated and cfg.select_mixture
+        if cfg.gated:  # starts at the mean of the markers
             self.select = nn.Linear(cfg.static_implicit_dim + cfg.ego_dim, cfg.markers)
             nn.init.zeros_(self.select.weight)
             nn.init.zeros_(self.select.bias)
@@ -488,7 +488,7 @@ class CivilModel(nn.Module):
         """Each window's squared error against ``policy_target``'s (B, *), averaged over
         the outputs (B,): L_policy's terms. In training with select_mixture, the gate's
         weighted sum of each marker's own error; otherwise that of ``policy_forward``."""
-        if not (self.training and self.cfg.select_mixture):
+        if not (self.training and self.policy.mixture):
             pred = self.policy_forward(state, explicit, static, ego)
             return ((pred.float() - target) ** 2).mean(dim=-1)
         outs, weights = self.policy_experts(state, explicit, static, ego)

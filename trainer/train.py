@@ -191,7 +191,7 @@ class Phase1(nn.Module):
         self.is_first = is_first
         self.first_weight = first_weight
         self.reached = reached
-        self.gate_weight = gate_weight
+        self.gate_weight = gate_weight if reached is not None else 0.0  # no gate, no label
 
     def forward(
         self,

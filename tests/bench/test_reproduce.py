@@ -217,6 +217,12 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     )
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --resume --marker-select --select-mixture")
+    for choice, options in (("off", "--no-marker-select"), ("blend", "--no-select-mixture")):
+        assert (
+            reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, marker_select=choice) is None
+        )
+        last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+        assert last.endswith(f"--no-progress --resume {options}" if choice == "off" else options)
     bc = reproduce.Run("stack", 40, 0, "bc")  # the gate's label only where markers train
     for method_run, taught in (
         (bc, False),
@@ -227,8 +233,10 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
         last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
         assert last.endswith("--select-target-weight 1.0") == taught, last
     with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(tmp_path / "x"), "--select-target-weight", "1", "--dry-run"])
-    assert exc.value.code == 2 and "needs --marker-select" in capsys.readouterr().err
+        reproduce.main(
+            ["--out", str(tmp_path / "x"), "--select-target-weight", "1", "--marker-select", "off"]
+        )
+    assert exc.value.code == 2 and "not with --marker-select off" in capsys.readouterr().err
     gated = tmp_path / "gated"
     argv = ["--out", str(gated), "--tasks", "stack", "--marker-select", "mixture", "--dry-run"]
     assert reproduce.main(argv) == 0

@@ -72,7 +72,7 @@ def test_parity_within_tolerance(tmp_path: Path, method: str, encoder: str) -> N
     "structure",
     [
         {"marker_tokens": True, "readout": "query"},
-        {"marker_select": True},
+        {"marker_select": True, "select_mixture": False},
         {"marker_select": True, "select_mixture": True},
     ],
     ids=["marker tokens, query", "marker select", "marker select, mixture"],

@@ -829,12 +829,60 @@ def test_the_gate_term_adds_its_cross_entropy_to_l_policy(tiny_light_dataset: Pa
 def test_the_gate_term_needs_a_gate_and_markers() -> None:
     gated = {"marker_dim": 12, "marker_select": True}
     with pytest.raises(ValueError, match="trains marker_select's gate; it needs it"):
-        preset("fast", "civil", marker_dim=12, select_target_weight=1.0)
+        preset("fast", "civil", marker_dim=12, marker_select=False, select_target_weight=1.0)
     with pytest.raises(ValueError, match="method bc trains none"):
         preset("fast", "bc", **gated, select_target_weight=1.0)
     with pytest.raises(ValueError, match="select_target_weight must be >= 0"):
         preset("fast", "civil", **gated, select_target_weight=-1.0)
     assert preset("fast", "explicit", **gated, select_target_weight=1.0).select_target_weight == 1.0
+
+
+def test_the_fast_preset_teaches_the_gate_to_the_methods_that_train_markers() -> None:
+    for method in ("civil", "explicit"):
+        cfg = preset("fast", method, marker_dim=12)
+        assert cfg.model.gated and cfg.model.select_mixture and cfg.select_target_weight == 1.0
+        off = preset("fast", method, marker_dim=12, marker_select=False)
+        assert not off.model.gated and not off.model.select_mixture
+        assert off.select_target_weight == 0.0
+        tokens = preset("fast", method, marker_dim=12, marker_tokens=True)
+        assert tokens.model.marker_tokens and not tokens.model.marker_select
+    for method in ("bc", "implicit"):
+        cfg = preset("fast", method, marker_dim=12)
+        assert not cfg.model.marker_select and cfg.select_target_weight == 0.0
+    paper = preset("paper", "civil", marker_dim=12)  # the paper's recipe has no gate
+    assert not paper.model.marker_select and paper.select_target_weight == 0.0
+
+
+def test_one_marker_has_no_gate_and_the_plain_policy() -> None:
+    """On pick's one marker marker_select has nothing to choose: the policy is the plain
+    one, parameter for parameter and output for output."""
+    gated = preset("fast", "civil", marker_dim=6).model
+    assert gated.marker_select and not gated.gated
+    plain = replace(gated, marker_select=False, select_mixture=False)
+    models = []
+    for cfg in (gated, plain):
+        torch.manual_seed(0)
+        models.append(CivilModel(cfg, with_causal=False).eval())
+    assert models[0].policy.select is None and not models[0].policy.mixture
+    a, b = (m.state_dict() for m in models)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    torch.manual_seed(1)
+    window = (
+        torch.randn(2, 5, 8),
+        torch.randn(2, 5, 6),
+        torch.randn(2, 5, 32),
+        torch.randn(2, 5, 32),
+    )
+    with torch.no_grad():
+        assert torch.equal(models[0].act(*window), models[1].act(*window))
+    models[0].train()  # and in training L_policy is the plain one's, not a mixture's
+    target = torch.randn(2, 7)
+    state, explicit, static, ego = window
+    torch.manual_seed(2)
+    err = models[0].policy_error(state, explicit, static, ego, target)
+    models[1].train()
+    torch.manual_seed(2)
+    assert torch.equal(err, models[1].policy_error(state, explicit, static, ego, target))
 
 
 def test_validation_reports_the_share_of_windows_where_the_gate_chose_the_reached_marker(
@@ -861,7 +909,7 @@ def test_validation_reports_the_share_of_windows_where_the_gate_chose_the_reache
     assert shares[1] == pytest.approx(1.0 - on_first)
     without = validate(model, frames, episodes, model.encoders, False, False, 1.0)
     assert np.isnan(without.gate_accuracy) and np.isfinite(without.action_mse)
-    ungated = CivilModel(replace(cfg, marker_select=False), with_causal=False)
+    ungated = CivilModel(replace(cfg, marker_select=False, select_mixture=False), with_causal=False)
     Normalisation.fit(frames, episodes).load_into(ungated)
     v = validate(ungated, frames, episodes, ungated.encoders, False, False, 1.0, reached)
     assert np.isnan(v.gate_accuracy)
