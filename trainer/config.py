@@ -182,7 +182,7 @@ class ModelConfig:
     @property
     def explicit_token_dim(self) -> int:
         """What one explicit token embeds: all of the explicit input, or one marker's."""
-        if self.marker_select:
+        if self.gated:
             return self.explicit_input_dim // self.markers
         return self.explicit_input_dim // self.explicit_tokens
 
@@ -375,8 +375,8 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
     1) CIVIL went from 0.10 to 0.84-0.86 on test scenes with it and on stack from BC's 0.00
     to 0.38 (docs/RESULTS.md, twenty-fifth to twenty-seventh rounds). Turning the gate off
     (``marker_select=False``, or asking for ``marker_tokens``) turns off what teaches it,
-    unless that is set too. On pick's
-    one marker the gate has nothing to choose and the policy is the plain one.
+    unless that is set too. On pick's one marker the gate has nothing to choose and the
+    policy is the plain one (``ModelConfig.gated``).
     """
     if name == "fast":
         cfg = TrainConfig(method=method, preset="fast")

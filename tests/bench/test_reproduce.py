@@ -217,12 +217,15 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
     )
     last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
     assert last.endswith("--no-progress --resume --marker-select --select-mixture")
-    for choice, options in (("off", "--no-marker-select"), ("blend", "--no-select-mixture")):
+    for choice, options in (
+        ("off", "--no-marker-select"),
+        ("blend", "--marker-select --no-select-mixture"),
+    ):
         assert (
             reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, marker_select=choice) is None
         )
         last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-        assert last.endswith(f"--no-progress --resume {options}" if choice == "off" else options)
+        assert last.endswith(f"--no-progress --resume {options}"), last
     bc = reproduce.Run("stack", 40, 0, "bc")  # the gate's label only where markers train
     for method_run, taught in (
         (bc, False),
