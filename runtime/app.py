@@ -230,6 +230,24 @@ def _reset(session: zenoh.Session, keys: Keys, doc: str, seq: int) -> ResetReply
     return reply
 
 
+def reset_robot(
+    session: zenoh.Session, keys: Keys, controller: ArmController, doc: str, seq: int
+) -> tuple[ResetReply, dict[str, Any]]:
+    """Reset the robot to a scenario with the controller silent, and leave the controller
+    holding the gripper as the reset set it. Returns the reply and the scenario drawn
+    (empty for a plain scene).
+
+    Every command carries the gripper's state, and the driver follows it; a controller
+    still streaming the last episode's gripper across the reset would open the gripper
+    on an object the scenario puts in it (stack's red block), or close it on nothing.
+    """
+    with controller.silent():
+        reply = _reset(session, keys, doc, seq)
+        meta = json.loads(reply.message) if reply.message.startswith("{") else {}
+        controller.reset(gripper_closed=bool(meta.get("in_gripper")))
+    return reply, meta
+
+
 def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
     """Run episodes; on any safety stop the arm is stopped and ``stopped_by`` says why."""
     stop = stop or threading.Event()
@@ -308,8 +326,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
             while i < len(requests):
                 controller.stop_motion()
                 resets += 1
-                reply = _reset(session, keys, requests[i], seq=resets)
-                meta = json.loads(reply.message) if reply.message.startswith("{") else {}
+                reply, meta = reset_robot(session, keys, controller, requests[i], seq=resets)
                 try:
                     time.sleep(0.05)
                     st, _ = status.get()

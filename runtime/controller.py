@@ -5,6 +5,9 @@ a second; the controller follows it with Ruckig at the command rate (default 250
 under the Franka velocity, acceleration and jerk limits, slows joints that approach a
 position limit, and publishes every command with a time-to-live. ``stop`` brings the
 target to zero and waits until the stream is at rest, under the same limits.
+
+While the robot resets, the controller is silent (:meth:`silent`): every command carries
+the gripper's state, and the reset decides it (a scenario can start with an object held).
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,6 +88,7 @@ class ArmController:
         self._gripper = Gripper()
         self._seq = 0
         self._running = threading.Event()
+        self._silent = False  # under the lock: publish nothing
         self._at_rest = threading.Event()
         self._at_rest.set()
         self._thread: threading.Thread | None = None
@@ -121,6 +127,21 @@ class ArmController:
             self._gripper.closed = gripper_closed
             self._tracker.reset(np.zeros(N_JOINTS))
             self._at_rest.set()
+
+    @contextmanager
+    def silent(self) -> Iterator[None]:
+        """Publish nothing inside the block: for a reset of the robot, which sets the
+        arm and the gripper itself. Once entered, no command of this controller is sent
+        until the block ends; the driver's watchdog holds the arm meanwhile, so enter it
+        with the arm at rest (:meth:`stop_motion`). Call :meth:`reset` inside it with the
+        gripper state the reset left, so that the first command after it agrees."""
+        with self._lock:
+            self._silent = True
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._silent = False
 
     # ------------------------------------------------------------ lifecycle
 
@@ -163,18 +184,20 @@ class ArmController:
                 )
                 if not np.any(target) and np.all(np.abs(v) < self.config.rest_velocity):
                     self._at_rest.set()
-            self._seq += 1
-            cmd = JointVelocityCommand(
-                seq=self._seq,
-                time=time.time(),
-                ttl=self.config.ttl_s,
-                dq=v,
-                gripper=1.0 if closed else 0.0,
-            )
-            self._pub.put(cmd.encode())
-            self.stats.commands += 1
-            if self.record:
-                self.log.append((time.perf_counter(), v.copy()))
+                # Published under the lock, so that none goes out once silent() is entered.
+                if not self._silent:
+                    self._seq += 1
+                    cmd = JointVelocityCommand(
+                        seq=self._seq,
+                        time=time.time(),
+                        ttl=self.config.ttl_s,
+                        dq=v,
+                        gripper=1.0 if closed else 0.0,
+                    )
+                    self._pub.put(cmd.encode())
+                    self.stats.commands += 1
+                    if self.record:
+                        self.log.append((time.perf_counter(), v.copy()))
             nxt += period
             delay = nxt - time.perf_counter()
             if delay > 0:

@@ -336,7 +336,10 @@ class SimDriver:
         gripper_closed = req.scenario is not None and bool(req.scenario.in_gripper)
         self.world.command(np.zeros(N_JOINTS), gripper_closed=gripper_closed)
         self._tracker.reset(np.zeros(N_JOINTS))
+        # Commands received before the reset belong to the last episode: one still
+        # waiting would set the gripper the reset just set.
         self._cmd = None
+        self._cmd_received = time.monotonic()
         self._last_cmd_seq = -1
         self._gripper_closed = gripper_closed
         self._tripped = False

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from civil.runtime.app import SHIPPED_MODEL, RunSettings, run
+from civil.runtime.app import SHIPPED_MODEL, RunSettings, reset_robot, run
+from civil.runtime.controller import ArmController
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import META_FILE, ModelDirError, sha256_file, verify
 from civil.runtime.protocol import JointState, JointVelocityCommand
@@ -149,6 +150,53 @@ def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None
     while time.monotonic() < deadline and not np.all(np.abs(w.states[-1].dq) < 2e-2):
         time.sleep(0.05)
     assert np.all(np.abs(w.states[-1].dq) < 2e-2), f"the arm is not at rest: {w.states[-1].dq}"
+
+
+def test_across_a_reset_the_controller_streams_the_gripper_the_scenario_sets() -> None:
+    """The controller streams a command every cycle, and each carries the gripper's state:
+    across a reset it must carry the reset's, or the driver opens the gripper on the red
+    block a stack scenario starts holding (or closes it on nothing for pick)."""
+    d = start_driver(robot="gripbot")
+    session = open_client_session(d.settings)
+    try:
+        states = Latest(session, d.keys.state, JointState.decode)
+        controller = ArmController(session, d.keys, states)
+        controller.start()
+        held, open_ = 0.05, 0.08  # m: the red block between the fingers; fingers open
+        for seq, (task, width) in enumerate(
+            (("stack", held), ("pick", open_), ("stack", held)), start=1
+        ):
+            controller.stop_motion()
+            doc = json.dumps({"sample": {"task": task, "split": "test", "seed": seq}})
+            reply, meta = reset_robot(session, d.keys, controller, doc, seq)
+            assert reply.ok and meta["task"] == task, reply.message
+            assert controller.gripper_closed is (task == "stack")
+            # Time for fingers opening or closing on a wrong command to get there.
+            time.sleep(0.6)
+            state, _ = states.get()
+            assert state.gripper_width == pytest.approx(width, abs=0.006), (task, state)
+        # Silent means silent: no command goes out inside the block, and the stream resumes.
+        seqs: list[int] = []
+        commands = Latest(
+            session,
+            d.keys.command,
+            JointVelocityCommand.decode,
+            on_message=lambda c: seqs.append(c.seq),
+        )
+        time.sleep(0.2)
+        assert len(seqs) > 10
+        with controller.silent():
+            time.sleep(0.05)  # a command already on the wire
+            quiet = len(seqs)
+            time.sleep(0.3)
+            assert len(seqs) == quiet
+        time.sleep(0.2)
+        assert len(seqs) > quiet + 10
+        commands.close()
+        controller.close()
+    finally:
+        session.close()
+        d.stop()
 
 
 def test_killing_the_driver_stops_with_driver_lost() -> None:
