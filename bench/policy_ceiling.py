@@ -175,6 +175,13 @@ def main(argv: list[str] | None = None) -> int:
         "marker each demonstration reached (civil-train --select-target-weight)",
     )
     p.add_argument(
+        "--route-by-label",
+        action="store_true",
+        help="with --select-mixture, each window's policy error on the marker its "
+        "demonstration reached alone, not weighed by the gate (which then learns from "
+        "--select-target-weight alone)",
+    )
+    p.add_argument(
         "--shared-marker-norm",
         action="store_true",
         help="normalise every marker slot with the statistics of all slots pooled, so one "
@@ -207,6 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     task = frames.meta.task
     if args.select_target_weight and not (args.marker_select and task != "pick"):
         p.error("--select-target-weight needs --marker-select and a task with a choice")
+    if args.route_by_label and not (args.select_mixture and args.select_target_weight):
+        p.error(
+            "--route-by-label needs --select-mixture and --select-target-weight to teach the gate"
+        )
     if args.target_only and task == "pick":
         p.error("--target-only: pick has one marker, there is no choice to take away")
     if args.target_only:
@@ -256,7 +267,10 @@ def main(argv: list[str] | None = None) -> int:
         zeros = torch.zeros(*rows.shape, cfg.static_implicit_dim)
         last = torch.from_numpy(rows[:, -1])
         target = model.policy_target(frames.state[last], frames.actions[last])
-        per_window = model.policy_error(frames.state[r], markers[r], implicit[r], zeros, target)
+        route = reached[last] if args.route_by_label else None
+        per_window = model.policy_error(
+            frames.state[r], markers[r], implicit[r], zeros, target, route
+        )
         out = first_weighted(per_window, first[last], first_weight)
         if args.select_target_weight and model.training:
             gate = model.policy.selection(implicit[last], zeros[:, -1])
@@ -359,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
         "marker_select": cfg.marker_select,
         "select_mixture": cfg.select_mixture,
         "select_target_weight": args.select_target_weight,
+        "route_by_label": args.route_by_label,
         "shared_marker_norm": args.shared_marker_norm,
         "select_gain": model.policy.SELECT_GAIN if cfg.marker_select else None,
         "readout": cfg.readout,

@@ -484,16 +484,24 @@ class CivilModel(nn.Module):
         static: torch.Tensor,
         ego: torch.Tensor,
         target: torch.Tensor,
+        route: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Each window's squared error against ``policy_target``'s (B, *), averaged over
         the outputs (B,): L_policy's terms. In training with select_mixture, the gate's
-        weighted sum of each marker's own error; otherwise that of ``policy_forward``."""
+        weighted sum of each marker's own error; otherwise that of ``policy_forward``.
+
+        ``route`` (B,), with select_mixture in training: the marker slot each window's
+        error is taken on alone, the gate's weights only where it is -1 (unknown)."""
         if not (self.training and self.policy.mixture):
             pred = self.policy_forward(state, explicit, static, ego)
             return ((pred.float() - target) ** 2).mean(dim=-1)
         outs, weights = self.policy_experts(state, explicit, static, ego)
         errors = ((outs.float() - target[:, None]) ** 2).mean(dim=-1)  # (B, m)
-        return (weights.float() * errors).sum(dim=-1)
+        weights = weights.float()
+        if route is not None:
+            slot = F.one_hot(route.clamp_min(0), self.policy.markers).to(weights.dtype)
+            weights = torch.where((route >= 0)[:, None], slot, weights)
+        return (weights * errors).sum(dim=-1)
 
     def policy_experts(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor

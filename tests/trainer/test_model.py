@@ -175,6 +175,31 @@ def test_select_mixture_moves_the_gate_to_the_marker_that_predicts_the_action() 
     )
 
 
+def test_a_route_takes_each_windows_error_on_its_marker_alone() -> None:
+    """Routed by a label, a window's error is its labelled marker's expert's alone and
+    gives the gate no gradient; a window without a label (-1) keeps the gate's mix."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(marker_dim=12, marker_select=True, select_mixture=True, dropout=0.0)
+    model = CivilModel(cfg, with_causal=False).train()
+    t = cfg.window
+    state = torch.randn(3, t, cfg.state_dim) * 0.1 + model.state_mean
+    explicit = torch.randn(3, t, cfg.marker_dim)
+    static, ego = torch.randn(3, t, cfg.static_implicit_dim), torch.randn(3, t, cfg.ego_dim)
+    target = torch.randn(3, cfg.policy_out_dim)
+    outs, weights = model.policy_experts(state, explicit, static, ego)
+    each = ((outs.detach() - target[:, None]) ** 2).mean(dim=-1)  # (3, 2)
+    route = torch.tensor([1, 0, -1])
+    err = model.policy_error(state, explicit, static, ego, target, route)
+    expected = torch.stack([each[0, 1], each[1, 0], (weights[2].detach() * each[2]).sum()])
+    torch.testing.assert_close(err, expected, atol=1e-5, rtol=1e-5)
+    err[:2].sum().backward()
+    assert not model.policy.select.bias.grad.any()  # the labelled windows leave the gate
+    model.zero_grad()
+    err = model.policy_error(state, explicit, static, ego, target, route)
+    err[2].backward()
+    assert model.policy.select.bias.grad.abs().sum() > 0
+
+
 def test_policy_structures_are_checked() -> None:
     with pytest.raises(ValueError, match="readout must be one of"):
         ModelConfig(readout="max")
