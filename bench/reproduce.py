@@ -5,6 +5,7 @@
                               [--methods civil bc explicit implicit] [--episodes 50]
                               [--epochs N] [--threads N]
     python bench/reproduce.py --report-only [--out runs/reproduce]
+                              [--from DIR[:METHOD,...] ...]
 
 For each task and seed it collects the largest number of demonstrations asked for (with as
 many play episodes) once; the smaller sizes train on the first N demonstrations and the
@@ -39,7 +40,10 @@ all written atomically), so running it again after an interruption goes on where
 stopped, and a training cut short goes on from its last finished epoch (``civil-train
 --resume``). It prints one line per step, and at the end (or with ``--report-only``, from
 whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
-``table.md`` and ``figure.png`` under ``--out``.
+``table.md`` and ``figure.png`` under ``--out``. ``--report-only --from`` reports over
+several folders instead (each with the methods after its colon, or all of them), for cells
+trained under different recipes (BC in one folder, CIVIL with the gate in another); a
+cell (task, demonstrations, seed, method) found in two of them is refused.
 """
 
 from __future__ import annotations
@@ -325,6 +329,40 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return m, math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1))
 
 
+def parse_source(text: str) -> tuple[Path, tuple[str, ...]]:
+    """``DIR`` or ``DIR:METHOD[,METHOD...]`` -> the folder and the methods taken from it."""
+    folder, _, names = text.partition(":")
+    methods = tuple(m for m in names.split(",") if m) if names else METHODS
+    unknown = sorted(set(methods) - set(METHODS))
+    if not folder or unknown:
+        raise ValueError(
+            f"--from {text!r}: expected DIR or DIR:METHOD[,METHOD...] with methods from "
+            f"{', '.join(METHODS)}" + (f" (not {', '.join(unknown)})" if unknown else "")
+        )
+    if not Path(folder).is_dir():
+        raise ValueError(f"--from {text!r}: no folder {folder}")
+    return Path(folder), methods
+
+
+def collect_sources(sources: list[tuple[Path, tuple[str, ...]]]) -> list[dict]:
+    """``collect_results`` over several folders, each with its methods; one cell each."""
+    rows: list[dict] = []
+    where: dict[tuple, Path] = {}
+    for folder, methods in sources:
+        for r in collect_results(folder):
+            if r["method"] not in methods:
+                continue
+            cell = (r["task"], r["demos"], r["seed"], r["method"])
+            if cell in where:
+                raise ValueError(
+                    f"{r['task']} N={r['demos']} seed={r['seed']} {r['method']} is in both "
+                    f"{where[cell]} and {folder}: say which with DIR:METHODS"
+                )
+            where[cell] = folder
+            rows.append(r)
+    return rows
+
+
 def collect_results(out: Path) -> list[dict]:
     rows = []
     for path in sorted(out.glob("*/demos*/seed*/*.eval.json")):
@@ -433,8 +471,11 @@ def figure(summary: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def report(out: Path) -> list[dict]:
-    summary = summarise(collect_results(out))
+def report(out: Path, rows: list[dict] | None = None) -> list[dict]:
+    """The table, summary.json and figure.png under ``out``, of its own results or of
+    ``rows`` (``collect_sources``)."""
+    summary = summarise(collect_results(out) if rows is None else rows)
+    out.mkdir(parents=True, exist_ok=True)
     text = table(summary)
     _atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     _atomic_write(out / "table.md", text + "\n")
@@ -495,6 +536,14 @@ def main(argv: list[str] | None = None) -> int:
         " machine) that civil-eval runs again (civil-eval --retries; default 3)",
     )
     p.add_argument("--report-only", action="store_true", help="summarise finished runs only")
+    p.add_argument(
+        "--from",
+        dest="sources",
+        nargs="+",
+        metavar="DIR[:METHOD,...]",
+        help="with --report-only: report over these folders' results (each with the methods "
+        "named, or all) into --out, instead of --out's own",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
     args = p.parse_args(argv)
     if min(args.demos) < 2 or args.episodes < 1:
@@ -520,6 +569,14 @@ def main(argv: list[str] | None = None) -> int:
         preset_cfg = TrainConfig(**given)  # the fast preset, with what was given
     except ValueError as exc:
         p.error(str(exc))
+    rows = None
+    if args.sources:
+        if not args.report_only:
+            p.error("--from reports over other folders: only with --report-only")
+        try:
+            rows = collect_sources([parse_source(t) for t in args.sources])
+        except ValueError as exc:
+            p.error(str(exc))
     if not args.report_only:
         # the phase-1 epochs the runs train for: --epochs, or the preset's
         epochs = preset_cfg.epochs if args.epochs is None else args.epochs
@@ -581,7 +638,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",
                 file=sys.stderr,
             )
-    report(args.out)
+    report(args.out, rows)
     return 0
 
 

@@ -111,6 +111,42 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     assert (tmp_path / "figure.png").stat().st_size > 5000
 
 
+def test_a_report_over_folders_takes_each_methods_cells_from_where_it_is_told(
+    reproduce, tmp_path: Path, capsys
+) -> None:
+    """CIVIL with the gate in one folder, BC in another that also holds an older CIVIL:
+    the combined report takes the methods each folder is named with, and refuses a cell
+    that two folders would both give."""
+    gate, plain, out = tmp_path / "gate", tmp_path / "plain", tmp_path / "both"
+    for seed, (civil, old, bc) in enumerate([(0.8, 0.1, 0.0), (0.9, 0.2, 0.1)]):
+        _result(gate, "stack", 40, seed, "civil", civil)
+        _result(plain, "stack", 40, seed, "civil", old)
+        _result(plain, "stack", 40, seed, "bc", bc)
+    assert (
+        reproduce.main(
+            ["--report-only", "--out", str(out), "--from", f"{gate}:civil", f"{plain}:bc"]
+        )
+        == 0
+    )
+    table = (out / "table.md").read_text()
+    assert "| stack | 40 | civil | 2 | 0.85 ± 0.07 | 1.00 ± 0.00 | 0.85 ± 0.07 |" in table
+    assert "| stack | 40 | bc | 2 | 0.05 ± 0.07 |" in table
+    assert (out / "figure.png").stat().st_size > 5000
+    assert not (gate / "table.md").exists() and not (plain / "table.md").exists()
+    for bad, says in (
+        ([f"{gate}", f"{plain}"], "stack N=40 seed=0 civil is in both"),
+        ([f"{plain}:bc,dagger"], "not dagger"),
+        ([f"{tmp_path / 'nowhere'}"], "no folder"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            reproduce.main(["--report-only", "--out", str(out), "--from", *bad])
+        assert exc.value.code == 2
+        assert says in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        reproduce.main(["--out", str(out), "--from", f"{gate}:civil"])
+    assert "only with --report-only" in capsys.readouterr().err
+
+
 def test_ceiling_probe_sees_positions_carried_over_unseen_frames(ceiling) -> None:
     import torch
 
