@@ -171,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
         "each demonstration reached (default: the preset's; fast: 1 with the gate)",
     )
     p.add_argument(
+        "--route-by-label",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --select-mixture and --select-target-weight, train each window's policy on "
+        "the expert of the marker its demonstration reached alone (default: off, the gate's mix)",
+    )
+    p.add_argument(
         "--readout",
         choices=READOUTS,
         help="what the action network reads: the mean of the last step's tokens, or a query "
@@ -268,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             overrides["first_window_weight"] = args.first_window_weight
         if args.select_target_weight is not None:
             overrides["select_target_weight"] = args.select_target_weight
+        if args.route_by_label is not None:
+            overrides["route_by_label"] = args.route_by_label
         if args.precise_norm is not None:
             overrides["precise_norm"] = args.precise_norm
         if args.pooled is not None:

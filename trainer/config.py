@@ -282,6 +282,13 @@ class TrainConfig:
     # scenes, blend or mixture; with this at 1 the ceiling reached 30/30 test scenes
     # (RESULTS.md, twenty-fourth round). Only for the methods that train markers.
     select_target_weight: float = 0.0
+    # With select_mixture and select_target_weight: in phase 1, each window's L_policy is
+    # the error of the reached marker's expert alone, not the gate's mix of the experts,
+    # so the other marker's expert never trains on a window whose action is not its own;
+    # the gate learns from the cross-entropy alone. On stack's ceiling (seed 0) test scenes
+    # went from 22/30 to 26/30, level with only the target marked (RESULTS.md,
+    # twenty-eighth round). Windows of demonstrations without a reached marker keep the mix.
+    route_by_label: bool = False
     # Play frames added to each phase-1 batch for L_explicit alone (0: phase 1 trains on
     # demonstrations only, as the paper's, and the paper preset). Play is recorded over the
     # test distribution's whole table; with f_psi supervised on demonstration frames only,
@@ -326,6 +333,11 @@ class TrainConfig:
         if self.select_target_weight and not self.model.marker_select:
             raise ValueError(
                 "TrainConfig.select_target_weight trains marker_select's gate; it needs it"
+            )
+        if self.route_by_label and not (self.model.select_mixture and self.select_target_weight):
+            raise ValueError(
+                "TrainConfig.route_by_label routes select_mixture's experts by the label that "
+                "select_target_weight teaches; it needs both"
             )
         if self.select_target_weight and not self.switches.marker_loss:
             raise ValueError(

@@ -183,6 +183,7 @@ class Phase1(nn.Module):
         first_weight: float = 1.0,
         reached: torch.Tensor | None = None,
         gate_weight: float = 0.0,
+        route: bool = False,
     ) -> None:
         super().__init__()
         self.model = model
@@ -192,6 +193,7 @@ class Phase1(nn.Module):
         self.first_weight = first_weight
         self.reached = reached
         self.gate_weight = gate_weight if reached is not None else 0.0  # no gate, no label
+        self.route = route and reached is not None and model.policy.mixture
 
     def forward(
         self,
@@ -209,7 +211,8 @@ class Phase1(nn.Module):
         to_policy = explicit.detach() if self.detach_explicit else explicit
         last = torch.from_numpy(batch.targets)
         target = m.policy_target(frames.state[last], frames.actions[last])
-        per_window = m.policy_error(state, to_policy[w], implicit[w], ego_f[w], target)
+        route = self.reached[last] if self.route else None
+        per_window = m.policy_error(state, to_policy[w], implicit[w], ego_f[w], target, route)
         if self.is_first is None:
             first = torch.zeros_like(per_window, dtype=torch.bool)
         else:
@@ -849,6 +852,7 @@ def _phase1(model: CivilModel, run: _Run) -> None:
             run.config.first_window_weight,
             run.reached(model) if run.config.select_target_weight else None,
             run.config.select_target_weight,
+            run.config.route_by_label,
         )
     )
     params = list(model.encoders.parameters()) + list(model.policy.parameters())

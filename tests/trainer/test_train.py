@@ -826,6 +826,58 @@ def test_the_gate_term_adds_its_cross_entropy_to_l_policy(tiny_light_dataset: Pa
     assert float(gate_loss(gate, none)) == 0.0
 
 
+def test_routed_by_the_label_l_policy_is_the_reached_markers_expert_alone(
+    tiny_light_dataset: Path,
+) -> None:
+    from civil.trainer.data import Normalisation, make_batch
+    from civil.trainer.train import Phase1, reached_markers
+
+    frames = load_frames(tiny_light_dataset)
+    cfg = tiny("civil")
+    model_cfg = replace(
+        cfg.model,
+        marker_dim=frames.meta.marker_dim,
+        marker_select=True,
+        select_mixture=True,
+        dropout=0.0,
+    )
+    model = CivilModel(model_cfg, with_causal=False).train()  # the mixture trains
+    Normalisation.fit(frames, [0, 1, 2]).load_into(model)
+    with torch.no_grad():  # a gate that leans, here mostly away from the reached button
+        torch.nn.init.normal_(model.policy.select.weight, std=0.1)
+    reached = reached_markers(model, frames)
+    batch = make_batch(np.concatenate([windows(frames, [e], 2)[:4] for e in range(4)]))
+    idx = torch.from_numpy(batch.frames)
+    static, ego = frames.static[idx], frames.ego[idx]
+    last = torch.from_numpy(batch.targets)
+    assert (reached[last] >= 0).all() and len(set(reached[last].tolist())) == 2
+    with torch.no_grad():
+        mixed = Phase1(model, True, reached=reached)(static, ego, batch, frames)[0]
+        routed = Phase1(model, True, reached=reached, route=True)(static, ego, batch, frames)[0]
+        explicit, implicit, ego_f = model.encoders(static, ego)
+        w = torch.from_numpy(batch.windows)
+        target = model.policy_target(frames.state[last], frames.actions[last])
+        outs, gate = model.policy_experts(frames.state[idx][w], explicit[w], implicit[w], ego_f[w])
+        each = ((outs.float() - target[:, None]) ** 2).mean(dim=-1)  # (B, markers)
+    # Untrained, the two experts' errors differ little (by 1e-4 to 1e-3 here), so the
+    # comparison is tight: each loss is its own formula, and the two formulas differ.
+    by_label = float(each.gather(1, reached[last][:, None]).mean())
+    by_gate = float((gate * each).sum(dim=-1).mean())
+    assert float(routed) == pytest.approx(by_label, abs=1e-6)
+    assert float(mixed) == pytest.approx(by_gate, abs=1e-6)
+    assert abs(by_label - by_gate) > 1e-4
+
+
+def test_routing_by_the_label_needs_the_mixture_and_the_label() -> None:
+    gated = {"marker_dim": 12, "marker_select": True}
+    with pytest.raises(ValueError, match="route_by_label routes select_mixture's experts"):
+        preset("fast", "civil", **gated, select_mixture=False, route_by_label=True)
+    with pytest.raises(ValueError, match="route_by_label routes select_mixture's experts"):
+        preset("fast", "civil", **gated, select_target_weight=0.0, route_by_label=True)
+    assert preset("fast", "civil", marker_dim=12, route_by_label=True).route_by_label
+    assert not preset("fast", "civil", marker_dim=12).route_by_label  # off in the preset
+
+
 def test_the_gate_term_needs_a_gate_and_markers() -> None:
     gated = {"marker_dim": 12, "marker_select": True}
     with pytest.raises(ValueError, match="trains marker_select's gate; it needs it"):
