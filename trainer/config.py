@@ -285,9 +285,9 @@ class TrainConfig:
     # With select_mixture and select_target_weight: in phase 1, each window's L_policy is
     # the error of the reached marker's expert alone, not the gate's mix of the experts,
     # so the other marker's expert never trains on a window whose action is not its own;
-    # the gate learns from the cross-entropy alone. On stack's ceiling (seed 0) test scenes
-    # went from 22/30 to 26/30, level with only the target marked (RESULTS.md,
-    # twenty-eighth round). Windows of demonstrations without a reached marker keep the mix.
+    # the gate learns from the cross-entropy alone. On stack's ceiling test scenes went
+    # from 22/30 and 23/30 (seeds 0, 1) to 26/30 on both, one short of only the target
+    # marked (RESULTS.md, twenty-eighth round). Windows without a reached marker keep the mix.
     route_by_label: bool = False
     # Play frames added to each phase-1 batch for L_explicit alone (0: phase 1 trains on
     # demonstrations only, as the paper's, and the paper preset). Play is recorded over the
