@@ -31,7 +31,8 @@ phase-1 batch for L_explicit (``--phase1-play-frames``, default the preset's; re
 when not 0), and ``--marker-select off|blend|mixture``, the gate on the markers for
 every method (``civil-train --[no-]marker-select [--[no-]select-mixture]``); left out,
 each method gets its preset's: the fast preset's taught mixture for civil and explicit,
-none for bc and implicit.
+none for bc and implicit. ``--route-by-label`` (recorded) trains that mixture on the
+reached marker's expert alone (``civil-train --route-by-label``).
 Reproductions side by side may share a (task, seed): the collection of a seed's dataset holds a lock on it
 (``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
 
@@ -241,6 +242,7 @@ def one_run(
     phase1_play_frames: int | None = None,
     marker_select: str | None = None,
     select_target_weight: float | None = None,
+    route_by_label: bool = False,
 ) -> Path | None:
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
@@ -285,6 +287,11 @@ def one_run(
             *(
                 ["--select-target-weight", str(select_target_weight)]
                 if select_target_weight is not None and MethodSwitches.of(run.method).marker_loss
+                else []
+            ),
+            *(
+                ["--route-by-label"]
+                if route_by_label and MethodSwitches.of(run.method).marker_loss
                 else []
             ),
         ],
@@ -529,6 +536,12 @@ def main(argv: list[str] | None = None) -> int:
         "civil-train --select-target-weight; recorded in the recipe)",
     )
     p.add_argument(
+        "--route-by-label",
+        action="store_true",
+        help="train the gate's mixture on each window's reached marker's expert alone, for the "
+        "methods that train markers (civil-train --route-by-label; recorded in the recipe)",
+    )
+    p.add_argument(
         "--retries",
         type=int,
         default=3,
@@ -560,6 +573,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(
             "--select-target-weight must be >= 0 and teaches a gate: not with --marker-select off"
         )
+    if args.route_by_label and args.marker_select in ("off", "blend"):
+        p.error("--route-by-label routes the gate's mixture: not with --marker-select off or blend")
     given = {
         k: getattr(args, k)
         for k in ("first_window_weight", "phase1_play_frames")
@@ -587,6 +602,8 @@ def main(argv: list[str] | None = None) -> int:
             recipe["marker_select"] = args.marker_select
         if args.select_target_weight is not None:
             recipe["select_target_weight"] = args.select_target_weight
+        if args.route_by_label:
+            recipe["route_by_label"] = True
         if preset_cfg.phase1_play_frames:  # folders trained before phase 1 saw play lack it
             recipe["phase1_play_frames"] = preset_cfg.phase1_play_frames
         if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
@@ -630,6 +647,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.phase1_play_frames,
                     args.marker_select,
                     args.select_target_weight,
+                    args.route_by_label,
                 )
                 is None
             )

@@ -271,11 +271,27 @@ def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys)
         assert reproduce.one_run(steps, method_run, tmp_path / "data.hdf5", 50, **kw) is None
         last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
         assert last.endswith("--select-target-weight 1.0") == taught, last
+        kw["route_by_label"] = True
+        assert reproduce.one_run(steps, method_run, tmp_path / "data.hdf5", 50, **kw) is None
+        last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+        assert last.endswith("--select-target-weight 1.0 --route-by-label") == taught, last
+        assert ("--route-by-label" in last) == taught, last  # bc: no markers, no route
     with pytest.raises(SystemExit) as exc:
         reproduce.main(
             ["--out", str(tmp_path / "x"), "--select-target-weight", "1", "--marker-select", "off"]
         )
     assert exc.value.code == 2 and "not with --marker-select off" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(
+            ["--out", str(tmp_path / "x"), "--route-by-label", "--marker-select", "blend"]
+        )
+    assert (
+        exc.value.code == 2 and "not with --marker-select off or blend" in capsys.readouterr().err
+    )
+    routed = tmp_path / "routed"
+    argv = ["--out", str(routed), "--tasks", "stack", "--route-by-label", "--dry-run"]
+    assert reproduce.main(argv) == 0
+    assert json.loads((routed / "recipe.json").read_text())["route_by_label"] is True
     gated = tmp_path / "gated"
     argv = ["--out", str(gated), "--tasks", "stack", "--marker-select", "mixture", "--dry-run"]
     assert reproduce.main(argv) == 0
