@@ -8,6 +8,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -793,23 +794,35 @@ def test_each_demonstration_reached_its_target_marker(tiny_light_dataset: Path) 
         assert (reached[start : start + length] == -1).all()
 
 
-def test_the_gate_term_adds_its_cross_entropy_to_l_policy(tiny_light_dataset: Path) -> None:
-    from civil.trainer.data import Normalisation, make_batch
-    from civil.trainer.train import Phase1, gate_loss, reached_markers
+def _leaning_gate(path: Path, **model: Any):
+    """Light's frames, a tiny CIVIL model with the mixture gate leaning at random (so that
+    its weights differ between windows), the reached markers, and a batch of 4 windows
+    from each of 4 demonstrations with its images."""
+    from civil.trainer.data import make_batch
+    from civil.trainer.train import reached_markers
 
-    frames = load_frames(tiny_light_dataset)
-    cfg = tiny("civil")
+    frames = load_frames(path)
     model_cfg = replace(
-        cfg.model, marker_dim=frames.meta.marker_dim, marker_select=True, select_mixture=True
+        tiny("civil").model,
+        marker_dim=frames.meta.marker_dim,
+        marker_select=True,
+        select_mixture=True,
+        **model,
     )
-    model = CivilModel(model_cfg, with_causal=False).eval()  # no dropout: the same twice
-    Normalisation.fit(frames, [0, 1, 2]).load_into(model)
-    with torch.no_grad():  # a gate that leans, so that the term differs between demos
-        torch.nn.init.normal_(model.policy.select.weight, std=0.1)
-    reached = reached_markers(model, frames)
+    net = CivilModel(model_cfg, with_causal=False)
+    Normalisation.fit(frames, [0, 1, 2]).load_into(net)
+    with torch.no_grad():
+        torch.nn.init.normal_(net.policy.select.weight, std=0.1)
     batch = make_batch(np.concatenate([windows(frames, [e], 2)[:4] for e in range(4)]))
     idx = torch.from_numpy(batch.frames)
-    static, ego = frames.static[idx], frames.ego[idx]
+    return frames, net, reached_markers(net, frames), batch, frames.static[idx], frames.ego[idx]
+
+
+def test_the_gate_term_adds_its_cross_entropy_to_l_policy(tiny_light_dataset: Path) -> None:
+    from civil.trainer.train import Phase1, gate_loss
+
+    frames, model, reached, batch, static, ego = _leaning_gate(tiny_light_dataset)
+    model.eval()  # no dropout: the same twice
     with torch.no_grad():
         plain = Phase1(model, True)(static, ego, batch, frames)[0]
         taught = Phase1(model, True, reached=reached, gate_weight=2.0)(static, ego, batch, frames)[
@@ -829,26 +842,11 @@ def test_the_gate_term_adds_its_cross_entropy_to_l_policy(tiny_light_dataset: Pa
 def test_routed_by_the_label_l_policy_is_the_reached_markers_expert_alone(
     tiny_light_dataset: Path,
 ) -> None:
-    from civil.trainer.data import Normalisation, make_batch
-    from civil.trainer.train import Phase1, reached_markers
+    from civil.trainer.train import Phase1
 
-    frames = load_frames(tiny_light_dataset)
-    cfg = tiny("civil")
-    model_cfg = replace(
-        cfg.model,
-        marker_dim=frames.meta.marker_dim,
-        marker_select=True,
-        select_mixture=True,
-        dropout=0.0,
-    )
-    model = CivilModel(model_cfg, with_causal=False).train()  # the mixture trains
-    Normalisation.fit(frames, [0, 1, 2]).load_into(model)
-    with torch.no_grad():  # a gate that leans, here mostly away from the reached button
-        torch.nn.init.normal_(model.policy.select.weight, std=0.1)
-    reached = reached_markers(model, frames)
-    batch = make_batch(np.concatenate([windows(frames, [e], 2)[:4] for e in range(4)]))
+    frames, model, reached, batch, static, ego = _leaning_gate(tiny_light_dataset, dropout=0.0)
+    model.train()  # the mixture trains
     idx = torch.from_numpy(batch.frames)
-    static, ego = frames.static[idx], frames.ego[idx]
     last = torch.from_numpy(batch.targets)
     assert (reached[last] >= 0).all() and len(set(reached[last].tolist())) == 2
     with torch.no_grad():
