@@ -335,9 +335,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
                         if st is not None and st.episode == reply.episode
                         else -1.0
                     )
-                    outcome = loop.run_episode(
-                        reply.episode, gripper_closed=bool(meta.get("in_gripper"))
-                    )
+                    outcome = loop.run_episode(reply.episode)
                 except SafetyStop as exc:
                     if exc.reason not in RETRIABLE or len(summary.retried) >= settings.retries:
                         raise

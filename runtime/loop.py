@@ -148,9 +148,10 @@ class PolicyLoop:
 
     # ------------------------------------------------------------ the episode
 
-    def run_episode(self, episode: int, gripper_closed: bool = False) -> EpisodeOutcome:
+    def run_episode(self, episode: int) -> EpisodeOutcome:
+        """One episode from the robot's reset: the controller starts as the reset left it
+        (``app.reset_robot``: at rest, the gripper as the scenario set it)."""
         self.policy.reset()
-        self.controller.reset(gripper_closed)
         last_seq = {"static": -1, "ego": -1}
         static_f: StaticFeatures | None = None
         ego_f: np.ndarray | None = None
