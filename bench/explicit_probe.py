@@ -1,15 +1,16 @@
 """Can the phase-1 encoder learn the marker readings alone, and how do batches made of few
 scenes slow it?
 
-    python bench/explicit_probe.py DATA.hdf5 [--steps 800] [--batch random|chunked] [--json]
+    python bench/explicit_probe.py DATA.hdf5 [--steps 800] [--batch random|chunked]
+        [--frames 64] [--json]
 
 Trains a fresh phase-1 encoder (the fast preset's) with L_explicit only, on masked images
 of the training demonstrations, and prints the loss every 200 steps and the R^2 of the
 explicit features against the marker readings per dimension, on training and validation
-frames. ``--batch random``: 64 frames drawn from all training episodes. ``--batch
-chunked``: like the trainer's batches at the fast preset (32 windows in chunks of 16),
-19 consecutive frames from each of 2 episodes: a batch shows only 2 scenes, and within an
-episode the marked objects (and so the targets) hardly change.
+frames. ``--batch random``: ``--frames`` frames (64) drawn from all training episodes.
+``--batch chunked``: like the trainer's batches at the fast preset (32 windows in chunks
+of 16), 19 consecutive frames from each of 2 episodes: a batch shows only 2 scenes, and
+within an episode the marked objects (and so the targets) hardly change.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("data", type=Path)
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--batch", choices=("random", "chunked"), default="random")
+    p.add_argument("--frames", type=int, default=64, help="frames per random batch")
     p.add_argument("--demos", type=int, default=40)
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1; 0: torch's choice)"
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     losses, t0 = [], time.perf_counter()
     for step in range(args.steps):
         if args.batch == "random":
-            pick = rng.choice(idx, 64)
+            pick = rng.choice(idx, args.frames)
         else:
             parts = []
             for ep in rng.choice(train_eps, CHUNKS, replace=False):

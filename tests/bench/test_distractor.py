@@ -143,11 +143,11 @@ def test_feature_error_reports_both_encoders_per_split(
 def test_explicit_probe_fits_the_training_markers(
     explicit_probe, tiny_pick_dataset: Path, capsys
 ) -> None:
-    argv = [str(tiny_pick_dataset), "--steps", "40", "--demos", "6", "--threads", "0", "--json"]
-    assert explicit_probe.main(argv) == 0
+    argv = [str(tiny_pick_dataset), "--steps", "40", "--frames", "16", "--demos", "6", "--json"]
+    assert explicit_probe.main([*argv, "--threads", "0"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["batch"] == "random" and len(out["train_r2"]) == 6
-    # 40 steps of L_explicit alone fit the block's x on the training frames.
+    # 40 steps of L_explicit alone, 16 frames each, fit the block's x on the training frames.
     assert out["train_r2"][0] > 0.5, out
     chunked = [str(tiny_pick_dataset), "--steps", "5", "--demos", "6", "--json"]
     assert explicit_probe.main([*chunked, "--batch", "chunked"]) == 0
