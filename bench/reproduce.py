@@ -41,7 +41,8 @@ all written atomically), so running it again after an interruption goes on where
 stopped, and a training cut short goes on from its last finished epoch (``civil-train
 --resume``). It prints one line per step, and at the end (or with ``--report-only``, from
 whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
-``table.md`` and ``figure.png`` under ``--out``. ``--report-only --from`` reports over
+``table.md`` and ``figure.png`` under ``--out``, and whether the targets hold
+(``targets``: printed after the table, in ``table.md`` and ``targets.json``). ``--report-only --from`` reports over
 several folders instead (each with the methods after its colon, or all of them), for cells
 trained under different recipes (BC in one folder, CIVIL with the gate in another); a
 cell (task, demonstrations, seed, method) found in two of them is refused.
@@ -69,6 +70,11 @@ from civil.trainer.state import StateError, load_state, state_path
 METHODS = ("civil", "bc", "explicit", "implicit")
 TASKS = ("pick", "light", "stack")
 RATES = ("success_rate", "seen_success_rate", "unseen_success_rate")
+# The issue's targets (``targets``): pick at 40 demonstrations, CIVIL's success on unseen
+# regions and its lead over BC there; every cell over this many seeds.
+PICK_UNSEEN = 0.8
+PICK_MARGIN = 0.3
+SEEDS_ASKED = 3
 EVAL_SEED = 500_000  # test scenarios: the same for every method, never a collection seed
 DATA_SEED_STRIDE = 10_000  # collection seeds of one reproduction seed
 
@@ -425,6 +431,82 @@ def table(summary: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def targets(summary: list[dict]) -> list[dict]:
+    """The issue's targets, each with its value and whether it holds.
+
+    On pick with 40 demonstrations: CIVIL at ``PICK_UNSEEN`` or more on unseen regions,
+    and ``PICK_MARGIN`` or more above BC there. On light and stack, at 40 demonstrations and
+    every other size reported: CIVIL's success ahead of BC's by more than the spread over
+    seeds, taken as the sum of the two methods' standard deviations (the stricter reading).
+    A target whose cells are missing is listed with ``holds`` None, as is the spread where
+    either method has fewer than 2 seeds; ``seeds`` is the fewer of the two methods' (the
+    issue asks for ``SEEDS_ASKED``). Values not known are None."""
+    by = {(e["task"], e["demos"], e["method"]): e for e in summary}
+    cells = {(e["task"], e["demos"]) for e in summary} | {(t, 40) for t in TASKS}
+    out = []
+    for task, demos in sorted(cells, key=lambda c: (TASKS.index(c[0]), c[1])):
+        civil, bc = by.get((task, demos, "civil")), by.get((task, demos, "bc"))
+        both = civil is not None and bc is not None
+        unseen = "unseen_success_rate"
+        if task == "pick" and demos == 40:
+            goals = [
+                (
+                    f"CIVIL unseen >= {PICK_UNSEEN:.2f}",
+                    civil[unseen] if civil else math.nan,
+                    PICK_UNSEEN,
+                    False,
+                ),
+                (
+                    f"CIVIL - BC unseen >= {PICK_MARGIN:.2f}",
+                    civil[unseen] - bc[unseen] if both else math.nan,
+                    PICK_MARGIN,
+                    False,
+                ),
+            ]
+        elif task in ("light", "stack"):
+            goals = [
+                (
+                    "CIVIL - BC > spread over seeds",
+                    civil["success_rate"] - bc["success_rate"] if both else math.nan,
+                    civil["success_std"] + bc["success_std"] if both else math.nan,
+                    True,
+                )
+            ]
+        else:
+            goals = []
+        for target, value, threshold, strict in goals:  # strict: above, not at least
+            known = not (math.isnan(value) or math.isnan(threshold))
+            out.append(
+                {
+                    "task": task,
+                    "demos": demos,
+                    "target": target,
+                    "value": value if not math.isnan(value) else None,
+                    "threshold": threshold if not math.isnan(threshold) else None,
+                    "holds": (value > threshold if strict else value >= threshold)
+                    if known
+                    else None,
+                    "seeds": min(civil["seeds"] if civil else 0, bc["seeds"] if bc else 0),
+                }
+            )
+    return out
+
+
+def targets_table(rows: list[dict]) -> str:
+    lines = [
+        f"| task | demos | target | value | threshold | holds | seeds (of {SEEDS_ASKED}) |",
+        "| --- | ---: | --- | ---: | ---: | --- | ---: |",
+    ]
+    for r in rows:
+        holds = {True: "yes", False: "no", None: "-"}[r["holds"]]
+        value, threshold = ("-" if x is None else f"{x:.2f}" for x in (r["value"], r["threshold"]))
+        lines.append(
+            f"| {r['task']} | {r['demos']} | {r['target']} | {value} | {threshold} | {holds} "
+            f"| {r['seeds']} |"
+        )
+    return "\n".join(lines)
+
+
 def figure(summary: list[dict], path: Path) -> None:
     """Success on unseen (filled circles, solid) and seen (open squares, dashed) target
     regions against the number of demonstrations, one panel per task, one colour per
@@ -483,8 +565,12 @@ def report(out: Path, rows: list[dict] | None = None) -> list[dict]:
     ``rows`` (``collect_sources``)."""
     summary = summarise(collect_results(out) if rows is None else rows)
     out.mkdir(parents=True, exist_ok=True)
+    goals = targets(summary)
     text = table(summary)
+    if goals:
+        text += "\n\n" + targets_table(goals)
     _atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    _atomic_write(out / "targets.json", json.dumps(goals, indent=1) + "\n")
     _atomic_write(out / "table.md", text + "\n")
     if summary:
         figure(summary, out / "figure.png")

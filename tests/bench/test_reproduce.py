@@ -111,6 +111,58 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     assert (tmp_path / "figure.png").stat().st_size > 5000
 
 
+def test_report_says_whether_each_target_holds(reproduce, tmp_path: Path) -> None:
+    """Pick at 40: CIVIL 0.9 on unseen regions, 0.6 above BC. Light: CIVIL 0.85 ± 0.07
+    against BC 0.05 ± 0.07 holds; stack: 0.55 ± 0.35 against 0.15 ± 0.07, a margin of 0.4
+    inside the spread of 0.42, does not. Light at 10: one seed, no spread to compare."""
+    for seed, (civil, bc) in enumerate([(0.8, 0.2), (0.9, 0.4), (1.0, 0.3)]):
+        _result(tmp_path, "pick", 40, seed, "civil", civil)
+        _result(tmp_path, "pick", 40, seed, "bc", bc)
+    for seed, (light, dark, stack, low) in enumerate([(0.8, 0.0, 0.3, 0.1), (0.9, 0.1, 0.8, 0.2)]):
+        _result(tmp_path, "light", 40, seed, "civil", light)
+        _result(tmp_path, "light", 40, seed, "bc", dark)
+        _result(tmp_path, "stack", 40, seed, "civil", stack)
+        _result(tmp_path, "stack", 40, seed, "bc", low)
+    _result(tmp_path, "light", 10, 0, "civil", 0.5)
+    _result(tmp_path, "light", 10, 0, "bc", 0.1)
+    reproduce.report(tmp_path)
+    rows = json.loads((tmp_path / "targets.json").read_text())
+    got = {(r["task"], r["demos"], r["target"]): r for r in rows}
+    assert len(got) == len(rows) == 5
+    unseen = got[("pick", 40, "CIVIL unseen >= 0.80")]
+    assert unseen["value"] == pytest.approx(0.9) and unseen["holds"] and unseen["seeds"] == 3
+    lead = got[("pick", 40, "CIVIL - BC unseen >= 0.30")]
+    assert lead["value"] == pytest.approx(0.6) and lead["holds"]
+    light = got[("light", 40, "CIVIL - BC > spread over seeds")]
+    assert light["value"] == pytest.approx(0.8) and light["threshold"] == pytest.approx(
+        0.1414, 1e-3
+    )
+    assert light["holds"] is True and light["seeds"] == 2
+    stack = got[("stack", 40, "CIVIL - BC > spread over seeds")]
+    assert stack["value"] == pytest.approx(0.4) and stack["holds"] is False
+    one = got[("light", 10, "CIVIL - BC > spread over seeds")]
+    assert one["value"] == pytest.approx(0.4) and one["threshold"] is None and one["holds"] is None
+    table = (tmp_path / "table.md").read_text()
+    assert "| stack | 40 | CIVIL - BC > spread over seeds | 0.40 | 0.42 | no | 2 |" in table
+    assert "| pick | 40 | CIVIL unseen >= 0.80 | 0.90 | 0.80 | yes | 3 |" in table
+
+
+def test_report_lists_the_targets_no_run_has_reached_yet(reproduce, tmp_path: Path) -> None:
+    _result(tmp_path, "stack", 40, 0, "civil", 0.7)
+    reproduce.report(tmp_path)
+    rows = json.loads((tmp_path / "targets.json").read_text())
+    assert [(r["task"], r["holds"], r["seeds"]) for r in rows] == [
+        ("pick", None, 0),
+        ("pick", None, 0),
+        ("light", None, 0),
+        ("stack", None, 0),
+    ]
+    assert (
+        "| pick | 40 | CIVIL unseen >= 0.80 | - | 0.80 | - | 0 |"
+        in (tmp_path / "table.md").read_text()
+    )
+
+
 def test_a_report_over_folders_takes_each_methods_cells_from_where_it_is_told(
     reproduce, tmp_path: Path, capsys
 ) -> None:
