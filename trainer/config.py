@@ -385,11 +385,11 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
     The fast preset gives the methods that train markers (civil, explicit) marker_select's
     gate as a mixture, taught the marker each demonstration reached: on light (seeds 0 and
     1) CIVIL went from 0.10 to 0.84-0.86 on test scenes with it; through the runtime it
-    reached 0.84 and 0.88 on light against BC's 0.02 and 0.04, and 0.84 on stack (seed 0)
-    against BC's 0.02 (docs/RESULTS.md, twenty-fifth to twenty-eighth rounds). Turning the
-    gate off (``marker_select=False``, or asking for ``marker_tokens``) turns off what
-    teaches it, unless that is set too. On pick's one marker the gate has nothing to choose and the
-    policy is the plain one (``ModelConfig.gated``).
+    reached 0.84 and 0.88 on light against BC's 0.02 and 0.04, and 0.84 and 0.32 on stack
+    against BC's 0.02 and 0.00 (seeds 0 and 1; docs/RESULTS.md, twenty-fifth to twenty-ninth
+    rounds). Turning the gate off (``marker_select=False``, or asking for ``marker_tokens``)
+    turns off what teaches it, unless that is set too. On pick's one marker the gate has
+    nothing to choose and the policy is the plain one (``ModelConfig.gated``).
     """
     if name == "fast":
         cfg = TrainConfig(method=method, preset="fast")
