@@ -42,10 +42,11 @@ stopped, and a training cut short goes on from its last finished epoch (``civil-
 --resume``). It prints one line per step, and at the end (or with ``--report-only``, from
 whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
 ``table.md`` and ``figure.png`` under ``--out``, and whether the targets hold
-(``targets``: printed after the table, in ``table.md`` and ``targets.json``). ``--report-only --from`` reports over
-several folders instead (each with the methods after its colon, or all of them), for cells
-trained under different recipes (BC in one folder, CIVIL with the gate in another); a
-cell (task, demonstrations, seed, method) found in two of them is refused.
+(``targets``: printed after the table, in ``table.md`` and ``targets.json``).
+``--report-only --from`` reports over several folders instead (each with the methods after
+its colon, or all of them), for cells trained under different recipes (BC in one folder,
+CIVIL with the gate in another); a cell (task, demonstrations, seed, method) found in two
+of them is refused.
 """
 
 from __future__ import annotations
