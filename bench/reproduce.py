@@ -260,6 +260,7 @@ def one_run(
     )
     if not ckpt.exists() and state_path(ckpt).exists():
         steps.say(f"train {run.label()}: {_interrupted(state_path(ckpt))}")
+    trains_markers = MethodSwitches.of(run.method).marker_loss
     ok = steps.run(
         f"train {run.label()}",
         ckpt,
@@ -293,14 +294,10 @@ def one_run(
             *SELECT_OPTIONS[marker_select],
             *(
                 ["--select-target-weight", str(select_target_weight)]
-                if select_target_weight is not None and MethodSwitches.of(run.method).marker_loss
+                if select_target_weight is not None and trains_markers
                 else []
             ),
-            *(
-                ["--route-by-label"]
-                if route_by_label and MethodSwitches.of(run.method).marker_loss
-                else []
-            ),
+            *(["--route-by-label"] if route_by_label and trains_markers else []),
         ],
     )
     ok = ok and steps.run(
@@ -566,10 +563,8 @@ def report(out: Path, rows: list[dict] | None = None) -> list[dict]:
     ``rows`` (``collect_sources``)."""
     summary = summarise(collect_results(out) if rows is None else rows)
     out.mkdir(parents=True, exist_ok=True)
-    goals = targets(summary)
-    text = table(summary)
-    if goals:
-        text += "\n\n" + targets_table(goals)
+    goals = targets(summary)  # never empty: pick, light and stack at 40 are always listed
+    text = table(summary) + "\n\n" + targets_table(goals)
     _atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     _atomic_write(out / "targets.json", json.dumps(goals, indent=1) + "\n")
     _atomic_write(out / "table.md", text + "\n")
