@@ -59,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    if args.frames < 1:
+        p.error(f"--frames must be at least 1, got {args.frames}")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -149,6 +149,9 @@ def test_explicit_probe_fits_the_training_markers(
     assert out["batch"] == "random" and len(out["train_r2"]) == 6
     # 40 steps of L_explicit alone, 16 frames each, fit the block's x on the training frames.
     assert out["train_r2"][0] > 0.5, out
+    with pytest.raises(SystemExit) as exc:
+        explicit_probe.main([str(tiny_pick_dataset), "--frames", "0", "--json"])
+    assert exc.value.code == 2 and "--frames must be at least 1, got 0" in capsys.readouterr().err
     chunked = [str(tiny_pick_dataset), "--steps", "5", "--demos", "6", "--json"]
     assert explicit_probe.main([*chunked, "--batch", "chunked"]) == 0
     assert json.loads(capsys.readouterr().out)["batch"] == "chunked"
