@@ -5,7 +5,7 @@
                               [--methods civil bc explicit implicit] [--episodes 50]
                               [--epochs N] [--threads N]
     python bench/reproduce.py --report-only [--out runs/reproduce]
-                              [--from DIR[:METHOD,...] ...]
+                              [--from DIR[:METHOD,...] ...] [--archive DIR]
 
 For each task and seed it collects the largest number of demonstrations asked for (with as
 many play episodes) once; the smaller sizes train on the first N demonstrations and the
@@ -47,6 +47,12 @@ whatever runs have finished) a table of mean and spread over seeds, ``summary.js
 its colon, or all of them), for cells trained under different recipes (BC in one folder,
 CIVIL with the gate in another); a cell (task, demonstrations, seed, method) found in two
 of them is refused.
+
+Beside each finished training it writes ``<method>.train.json``: for each phase the epoch
+kept and its validation numbers, and the training's wall time. ``--archive DIR`` copies
+the recipe and every finished cell's results and training records (a few kilobytes a
+cell) to DIR in the same layout, so that a report over them (``--report-only --from DIR``)
+outlives the data, checkpoints and exports, which are too large to keep with the code.
 """
 
 from __future__ import annotations
@@ -65,6 +71,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from civil.sim_robot.collect import SUCCESS_TAIL
+from civil.trainer.checkpoint import CheckpointError, load_checkpoint
 from civil.trainer.config import MethodSwitches, TrainConfig
 from civil.trainer.state import StateError, load_state, state_path
 
@@ -237,6 +244,77 @@ SELECT_OPTIONS = {
 }
 
 
+def _number(x: float) -> float | None:
+    return None if x is None or math.isnan(x) else x
+
+
+def training_record(ckpt: Path) -> dict:
+    """What a cell's training kept, from its checkpoint: for each phase the epoch kept (the
+    lowest ``val_select``, as the trainer keeps it) with its validation numbers, and the
+    wall time of the whole training (resumed trainings included)."""
+    ck = load_checkpoint(ckpt)
+    h = ck.history
+    phases = []
+    for phase in sorted(set(h.get("phase", []))):
+        rows = [i for i, p in enumerate(h["phase"]) if p == phase]
+        kept = min(rows, key=lambda i: (math.isnan(h["val_select"][i]), h["val_select"][i]))
+        phases.append(
+            {
+                "phase": phase,
+                "epochs": len(rows),
+                "kept_epoch": h["epoch"][kept],
+                **{
+                    k: _number(h[k][kept])
+                    for k in (
+                        "val_action_mse",
+                        "val_policy_first",
+                        "val_causal",
+                        "val_gate_accuracy",
+                    )
+                    if k in h
+                },
+            }
+        )
+    seconds = h.get("seconds") or [float("nan")]
+    return {
+        "method": ck.config.method,
+        "sha256": ck.sha256,
+        "seconds": _number(seconds[-1]),
+        "phases": phases,
+    }
+
+
+def record_training(steps: Steps, ckpt: Path, record: Path) -> bool:
+    """``record`` (``training_record`` as JSON) beside a finished training, once."""
+    if record.exists() or steps.dry_run:
+        return True
+    try:
+        doc = training_record(ckpt)
+    except CheckpointError as exc:
+        steps.say(f"record {ckpt}: FAILED: {exc}")
+        return False
+    _atomic_write(record, json.dumps(doc) + "\n")
+    return True
+
+
+# A cell's files that ``--archive`` keeps: small, and all the report needs.
+RECORDS = ("*.eval.json", "*.train.json")
+
+
+def archive(out: Path, dest: Path) -> int:
+    """Copy ``out``'s recipe and every finished cell's records (``RECORDS``) to ``dest``, in
+    the same layout, so ``--report-only --from dest`` reports them without the checkpoints
+    and data. Returns the number of files copied."""
+    paths = [out / "recipe.json"] if (out / "recipe.json").exists() else []
+    for pattern in RECORDS:
+        paths += sorted(out.glob(f"*/demos*/seed*/{pattern}"))
+    for path in paths:
+        target = dest / path.relative_to(out)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, target)
+    return len(paths)
+
+
 def one_run(
     steps: Steps,
     run: Run,
@@ -300,6 +378,7 @@ def one_run(
             *(["--route-by-label"] if route_by_label and trains_markers else []),
         ],
     )
+    ok = ok and record_training(steps, ckpt, folder / f"{run.method}.train.json")
     ok = ok and steps.run(
         f"export {run.label()}", model, ["civil-export", str(ckpt), "--out", str(model)]
     )
@@ -639,6 +718,14 @@ def main(argv: list[str] | None = None) -> int:
         help="with --report-only: report over these folders' results (each with the methods "
         "named, or all) into --out, instead of --out's own",
     )
+    p.add_argument(
+        "--archive",
+        type=Path,
+        metavar="DIR",
+        help="at the end, copy --out's recipe and each finished cell's results and training "
+        "record (the kept epochs' validation numbers, the wall time) to DIR in the same "
+        "layout: a few kilobytes a cell, enough for --report-only --from DIR",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
     args = p.parse_args(argv)
     if min(args.demos) < 2 or args.episodes < 1:
@@ -739,6 +826,8 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
     report(args.out, rows)
+    if args.archive:
+        print(f"archived {archive(args.out, args.archive)} files to {args.archive}")
     return 0
 
 

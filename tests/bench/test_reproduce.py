@@ -463,3 +463,79 @@ def test_a_training_interrupted_before_is_said_to_go_on(reproduce, tmp_path: Pat
     state.write_bytes(b"damaged")
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50) is None
     assert "its state cannot be continued" in (steps.out / "reproduce.log").read_text()
+
+
+def test_a_training_record_keeps_each_phases_epoch_and_an_archive_reports_it(
+    reproduce, tmp_path: Path, capsys
+) -> None:
+    """The record of a two-phase training names, per phase, the epoch with the lowest
+    selection score (not the last, nor the lowest action MSE) and its validation numbers;
+    the archive copies it with the results, not the checkpoint, and a report over the
+    archive gives the cell."""
+    from civil.trainer.checkpoint import save_checkpoint
+    from civil.trainer.config import TrainConfig
+    from civil.trainer.model import CivilModel
+
+    nan = float("nan")
+    config = TrainConfig()
+    history = {
+        "epoch": [0, 1, 2, 10, 11],
+        "phase": [1, 1, 1, 2, 2],
+        "val_select": [0.5, 0.3, 0.4, 0.2, 0.25],
+        "val_action_mse": [0.6, 0.35, 0.3, 0.35, 0.35],
+        "val_policy_first": [2.0, 1.5, 1.4, 1.5, 1.5],
+        "val_causal": [nan, nan, nan, 0.2, 0.25],
+        "val_gate_accuracy": [nan] * 5,
+        "seconds": [10.0, 20.0, 30.0, 40.0, 55.0],
+    }
+    out = tmp_path / "out"
+    folder = out / "pick" / "demos40" / "seed0"
+    folder.mkdir(parents=True)
+    ckpt = folder / "civil.pt"
+    model = CivilModel(config.model, with_causal=config.switches.phase2)
+    save_checkpoint(ckpt, model, config, {"task": "pick"}, history)
+    steps = reproduce.Steps(out, dry_run=False)
+    record = folder / "civil.train.json"
+    assert reproduce.record_training(steps, ckpt, record)
+    doc = json.loads(record.read_text())
+    assert doc["method"] == "civil" and doc["seconds"] == 55.0
+    assert doc["phases"] == [
+        {
+            "phase": 1,
+            "epochs": 3,
+            "kept_epoch": 1,
+            "val_action_mse": 0.35,
+            "val_policy_first": 1.5,
+            "val_causal": None,
+            "val_gate_accuracy": None,
+        },
+        {
+            "phase": 2,
+            "epochs": 2,
+            "kept_epoch": 10,
+            "val_action_mse": 0.35,
+            "val_policy_first": 1.5,
+            "val_causal": 0.2,
+            "val_gate_accuracy": None,
+        },
+    ]
+    broken = folder / "bc.pt"
+    broken.write_bytes(b"not a checkpoint")
+    assert not reproduce.record_training(steps, broken, folder / "bc.train.json")
+    assert not (folder / "bc.train.json").exists()
+    assert "record" in (out / "reproduce.log").read_text().splitlines()[-1]
+
+    _result(out, "pick", 40, 0, "civil", 0.9)
+    (out / "recipe.json").write_text(json.dumps({"epochs": 100}) + "\n")
+    kept = tmp_path / "kept"
+    assert reproduce.main(["--report-only", "--out", str(out), "--archive", str(kept)]) == 0
+    assert "archived 3 files" in capsys.readouterr().out
+    copied = sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*") if p.is_file())
+    assert copied == [
+        "pick/demos40/seed0/civil.eval.json",
+        "pick/demos40/seed0/civil.train.json",
+        "recipe.json",
+    ]
+    again = tmp_path / "again"
+    assert reproduce.main(["--report-only", "--out", str(again), "--from", f"{kept}:civil"]) == 0
+    assert "| pick | 40 | civil | 1 | 0.90 | 1.00 | 0.90 |" in (again / "table.md").read_text()
