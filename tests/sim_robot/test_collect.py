@@ -179,3 +179,25 @@ def test_an_episode_that_never_succeeds_stops_at_max_steps() -> None:
     finally:
         env.close()
     assert not ok and len(episode) == 4
+
+
+def test_a_collection_resumed_on_a_complete_file_adds_nothing_and_keeps_the_file(
+    tiny_pick_dataset: Path, tmp_path: Path
+) -> None:
+    """``civil-collect --append`` with the counts a file already holds (a reproduction
+    resumed): nothing recorded, and the very file kept, so a folder that hard-links it
+    still shares it."""
+    import os
+    import shutil
+
+    from civil.sim_robot.collect import collect, packaged_grounder
+
+    out, shared = tmp_path / "pick.hdf5", tmp_path / "shared.hdf5"
+    shutil.copyfile(tiny_pick_dataset, out)
+    os.link(out, shared)
+    config = CollectConfig(task="pick", out=out, episodes=6, play=2, append=True, progress=False)
+    report = collect(config, packaged_grounder())
+    assert (report.demos, report.play, report.wanted) == (0, 0, 0)
+    assert out.stat().st_ino == shared.stat().st_ino and out.stat().st_nlink == 2
+    assert out.read_bytes() == tiny_pick_dataset.read_bytes()
+    assert not out.with_name("pick.hdf5.parts").exists()

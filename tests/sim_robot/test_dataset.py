@@ -165,6 +165,32 @@ def test_existing_file_needs_append_and_append_adds_to_it(tmp_path: Path) -> Non
     assert check(out) == []
 
 
+def test_appending_nothing_to_a_finished_file_leaves_that_file(tmp_path: Path) -> None:
+    """A collection resumed on a complete file adds nothing: the file is put back, not
+    rewritten, so a hard link to it (another folder sharing the data) stays one."""
+    out = tmp_path / "d.hdf5"
+    w = DatasetWriter(out, meta())
+    w.add(episode(5, 1))
+    w.add(episode(4, 2), play=True)
+    w.consolidate()
+    shared = tmp_path / "shared.hdf5"
+    os.link(out, shared)
+    before = out.read_bytes()
+    w = DatasetWriter(out, meta(), append=True)
+    assert w.counts == (1, 1)
+    w.consolidate()
+    assert out.stat().st_ino == shared.stat().st_ino and out.stat().st_nlink == 2
+    assert out.read_bytes() == before
+    assert not (tmp_path / "d.hdf5.parts").exists()
+    assert check(out) == []
+    w = DatasetWriter(out, meta(), append=True)  # something added: a new file, both kept
+    w.add(episode(6, 3))
+    w.consolidate()
+    assert out.stat().st_ino != shared.stat().st_ino and shared.read_bytes() == before
+    with Dataset(out) as ds:
+        assert ds.names() == ["demo_0", "demo_1"] and ds.names(True) == ["play_0"]
+
+
 def test_appending_through_a_symbolic_link_is_refused_and_moves_nothing(tmp_path: Path) -> None:
     (tmp_path / "a").mkdir()
     real = tmp_path / "a" / "d.hdf5"
