@@ -388,8 +388,9 @@ def preset(name: str, method: str, **overrides: Any) -> TrainConfig:
     reached 0.84 and 0.88 on light against BC's 0.02 and 0.04, and 0.84 and 0.32 on stack
     against BC's 0.02 and 0.00 (seeds 0 and 1; docs/RESULTS.md, twenty-fifth to twenty-ninth
     rounds). Those runs weighed each demonstration's first window 10 for both methods, as
-    the reproduction does (``first_window_weight``; the preset's is 1: with the gate taught, at
-    1 light's ceiling lost 2 of 30 test scenes and stack's gained 2, twenty-sixth round). Turning the gate off (``marker_select=False``, or asking for ``marker_tokens``)
+    the reproduction does (``first_window_weight``). The preset's weight is 1: with the gate
+    taught, at 1 light's ceiling lost 2 of 30 test scenes and stack's gained 2 (twenty-sixth
+    round). Turning the gate off (``marker_select=False``, or asking for ``marker_tokens``)
     turns off what teaches it, unless that is set too. On pick's one marker the gate has
     nothing to choose and the policy is the plain one (``ModelConfig.gated``).
     """
