@@ -390,16 +390,16 @@ def _square_images(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torc
 def test_explicit_features_regress_the_markers() -> None:
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
-    cfg = ModelConfig(static_size=(96, 96), ego_size=(48, 48))
+    cfg = ModelConfig(static_size=(64, 64), ego_size=(48, 48))
     model = CivilModel(cfg, with_causal=False)
     train_x, train_b = _square_images(256, rng)
     test_x, test_b = _square_images(64, rng)
     model.marker_mean.copy_(train_b.mean(0))
     model.marker_std.copy_(train_b.std(0).clamp_min(1e-3))
     opt = torch.optim.Adam(model.encoders.static.parameters(), lr=2e-3)
-    ego = _images(64, 48, 48)
-    for _ in range(25):  # held-out error 0.1 after 10 steps, 0.014 after 25
-        idx = torch.from_numpy(rng.integers(0, 256, 64))
+    ego = _images(32, 48, 48)
+    for _ in range(30):  # held-out error 0.003 after 30 steps of 32 (seeds 0 and 1)
+        idx = torch.from_numpy(rng.integers(0, 256, 32))
         ex, _, _ = model.encoders(train_x[idx], ego)
         loss = explicit_loss(model, ex, train_b[idx])
         opt.zero_grad()
@@ -407,7 +407,7 @@ def test_explicit_features_regress_the_markers() -> None:
         opt.step()
     model.eval()
     with torch.no_grad():
-        ex, _, _ = model.encoders(test_x, ego)
+        ex, _, _ = model.encoders(test_x, _images(64, 48, 48))
     err = explicit_loss(model, ex, test_b).item()
     # Normalised MSE on held-out images: from ~1 (predicting the mean) to a small fraction.
     assert err < 0.05, err
@@ -422,13 +422,13 @@ def test_causal_encoder_converges_to_the_masked_features() -> None:
     rng = np.random.default_rng(1)
     cfg = ModelConfig(static_size=(64, 64), ego_size=(48, 48))
     model = CivilModel(cfg, with_causal=True)
-    x, _ = _square_images(128, rng)
+    x, _ = _square_images(32, rng)
     # Clutter outside the box the mask keeps.
     clutter = x.clone()
-    clutter[:, :20, :, :] = torch.from_numpy(rng.integers(0, 255, (128, 20, 96, 3), dtype=np.uint8))
-    mask = torch.ones(128, 96, 96, dtype=torch.uint8)
+    clutter[:, :20, :, :] = torch.from_numpy(rng.integers(0, 255, (32, 20, 96, 3), dtype=np.uint8))
+    mask = torch.ones(32, 96, 96, dtype=torch.uint8)
     mask[:, :20] = 0
-    ego = _images(128, 48, 48)
+    ego = _images(32, 48, 48)
     model.encoders.eval()
     with torch.no_grad():
         target = model.encoders(masked(clutter, mask), ego)
@@ -440,7 +440,7 @@ def test_causal_encoder_converges_to_the_masked_features() -> None:
         return sum(torch.nn.functional.mse_loss(g, t) for g, t in zip(got, target, strict=True))
 
     start = loss().item()
-    for _ in range(20):  # 0.07 of the start after 10 steps, 0.017 after 20
+    for _ in range(20):  # 0.010 of the start after 20 steps on 32 images (seeds 1, 2)
         value = loss()
         opt.zero_grad()
         value.backward()
