@@ -246,6 +246,9 @@ def test_ddp_with_two_gloo_processes(tiny_pick_dataset: Path, tmp_path: Path) ->
             "1",
             "--phase2-epochs",
             "1",
+            "--no-precise-norm",  # a pass over the frames before each validation: its own tests
+            "--phase1-play-frames",
+            "0",
             "--no-progress",
             "--threads",
             "1",
