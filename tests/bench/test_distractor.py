@@ -123,8 +123,8 @@ def test_feature_error_reports_both_encoders_per_split(
         epochs=1,
         phase2_epochs=1,
         batch_windows=64,
-        static_size=(64, 64),
-        ego_size=(48, 48),
+        static_size=(48, 48),
+        ego_size=(32, 32),
         precise_norm=False,
         phase1_play_frames=0,
     )
