@@ -584,11 +584,22 @@ def targets_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def spread_bars(means: list[float], stds: list[float]) -> list[list[float]]:
+    """Error bars (below, above) of rates: one standard deviation each way, cut at 0 and 1
+    (a rate's bar past 1.0 would draw a success no seed can have); none without a spread."""
+    below, above = [], []
+    for m, sd in zip(means, stds, strict=True):
+        spread = 0.0 if math.isnan(sd) else sd
+        below.append(min(spread, m))
+        above.append(min(spread, 1.0 - m))
+    return [below, above]
+
+
 def figure(summary: list[dict], path: Path) -> None:
     """Success on unseen (filled circles, solid) and seen (open squares, dashed) target
     regions against the number of demonstrations, one panel per task, one colour per
     method (nudged apart along x so that equal values stay visible), bars = spread over
-    seeds; one legend for all panels."""
+    seeds (``spread_bars``); one legend for all panels."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -612,10 +623,11 @@ def figure(summary: list[dict], path: Path) -> None:
             n = [e["demos"] + 0.6 * (i - (len(METHODS) - 1) / 2) for e in es]
             for key, fmt, face in styles:
                 std = key.replace("rate", "std")
+                means = [e[key] for e in es]
                 handle = ax.errorbar(
                     n,
-                    [e[key] for e in es],
-                    yerr=[0.0 if math.isnan(e[std]) else e[std] for e in es],
+                    means,
+                    yerr=spread_bars(means, [e[std] for e in es]),
                     fmt=fmt,
                     color=colours[method],
                     markerfacecolor=face,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -109,6 +110,14 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     assert "| light | 10 | civil | 1 | 0.50 | 1.00 | 0.50 |" in table
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     assert (tmp_path / "figure.png").stat().st_size > 5000
+
+
+def test_the_figures_bars_stop_at_the_rates_bounds(reproduce) -> None:
+    """Light's seen CIVIL, 0.94 +- 0.08 over two seeds, gets a bar up to 1.0, not 1.02; one
+    seed (no spread) gets none."""
+    below, above = reproduce.spread_bars([0.94, 0.03, 0.5, 0.3], [0.08, 0.04, 0.1, math.nan])
+    assert below == pytest.approx([0.08, 0.03, 0.1, 0.0])
+    assert above == pytest.approx([0.06, 0.04, 0.1, 0.0])
 
 
 def test_report_says_whether_each_target_holds(reproduce, tmp_path: Path) -> None:
