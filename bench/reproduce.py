@@ -41,8 +41,10 @@ all written atomically), so running it again after an interruption goes on where
 stopped, and a training cut short goes on from its last finished epoch (``civil-train
 --resume``). It prints one line per step, and at the end (or with ``--report-only``, from
 whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
-``table.md`` and ``figure.png`` under ``--out``, and whether the targets hold
-(``targets``: printed after the table, in ``table.md`` and ``targets.json``).
+``table.md`` and ``figure.png`` under ``--out``, whether the targets hold
+(``targets``: printed after the table, in ``table.md`` and ``targets.json``), and one line
+per cell: its successes and, from its training record, the kept epoch, its validation
+numbers and the training's wall time (``cells_table``).
 ``--report-only --from`` reports over several folders instead (each with the methods after
 its colon, or all of them), for cells trained under different recipes (BC in one folder,
 CIVIL with the gate in another); a cell (task, demonstrations, seed, method) found in two
@@ -465,9 +467,20 @@ def collect_results(out: Path) -> list[dict]:
                 "seed": int(seed_dir.name.removeprefix("seed")),
                 "method": path.name.removesuffix(".eval.json"),
                 **{k: doc.get(k) for k in (*RATES, "episodes", "seen_episodes", "unseen_episodes")},
+                "training": _training(path.with_name(path.name.replace(".eval.", ".train."))),
             }
         )
     return rows
+
+
+def _training(record: Path) -> dict | None:
+    """The model a cell evaluated, from its training record: the last phase's kept epoch
+    (the weights exported) with its validation numbers, and the wall time."""
+    if not record.exists():
+        return None
+    doc = json.loads(record.read_text())
+    last = doc["phases"][-1] if doc.get("phases") else {}
+    return {**last, "seconds": doc.get("seconds")}
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -504,6 +517,44 @@ def table(summary: list[dict]) -> str:
             f"| {e['task']} | {e['demos']} | {e['method']} | {e['seeds']} | "
             + " | ".join(cells)
             + " |"
+        )
+    return "\n".join(lines)
+
+
+def _count(rate: float | None, n: int | None) -> str:
+    return "-" if rate is None or not n else f"{round(rate * n)}/{n}"
+
+
+def cells_table(rows: list[dict]) -> str:
+    """One line per cell (task, demonstrations, seed, method): its successes, and the
+    training behind it where the cell has a training record."""
+    lines = [
+        "| task | demos | seed | method | all | seen | unseen "
+        "| kept epoch: val action MSE / first windows | gate right (val) | training wall |",
+        "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    order = sorted(
+        rows,
+        key=lambda r: (TASKS.index(r["task"]), r["demos"], METHODS.index(r["method"]), r["seed"]),
+    )
+    for r in order:
+        t = r.get("training") or {}
+        mse, first, gate, wall = (
+            t.get(k) for k in ("val_action_mse", "val_policy_first", "val_gate_accuracy", "seconds")
+        )
+        kept = (
+            "-"
+            if t.get("kept_epoch") is None
+            else f"{t['kept_epoch']}: "
+            + " / ".join("-" if v is None else f"{v:.3f}" for v in (mse, first))
+        )
+        lines.append(
+            f"| {r['task']} | {r['demos']} | {r['seed']} | {r['method']} "
+            f"| {_count(r['success_rate'], r['episodes'])} "
+            f"| {_count(r['seen_success_rate'], r['seen_episodes'])} "
+            f"| {_count(r['unseen_success_rate'], r['unseen_episodes'])} | {kept} "
+            f"| {'-' if gate is None else f'{gate:.3f}'} "
+            f"| {'-' if wall is None else f'{wall:.0f} s'} |"
         )
     return "\n".join(lines)
 
@@ -650,12 +701,15 @@ def figure(summary: list[dict], path: Path) -> None:
 
 
 def report(out: Path, rows: list[dict] | None = None) -> list[dict]:
-    """The table, summary.json and figure.png under ``out``, of its own results or of
-    ``rows`` (``collect_sources``)."""
-    summary = summarise(collect_results(out) if rows is None else rows)
+    """The tables (over seeds, the targets, each cell), summary.json and figure.png under
+    ``out``, of its own results or of ``rows`` (``collect_sources``)."""
+    rows = collect_results(out) if rows is None else rows
+    summary = summarise(rows)
     out.mkdir(parents=True, exist_ok=True)
     goals = targets(summary)  # never empty: pick, light and stack at 40 are always listed
     text = table(summary) + "\n\n" + targets_table(goals)
+    if rows:
+        text += "\n\n" + cells_table(rows)
     _atomic_write(out / "summary.json", json.dumps(summary, indent=1) + "\n")
     _atomic_write(out / "targets.json", json.dumps(goals, indent=1) + "\n")
     _atomic_write(out / "table.md", text + "\n")

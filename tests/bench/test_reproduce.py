@@ -108,6 +108,7 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     table = (tmp_path / "table.md").read_text()
     assert "| pick | 40 | civil | 3 | 0.90 ± 0.10 | 1.00 ± 0.00 | 0.90 ± 0.10 |" in table
     assert "| light | 10 | civil | 1 | 0.50 | 1.00 | 0.50 |" in table
+    assert "| light | 10 | 0 | civil | 25/50 | 10/10 | 20/40 | - | - | - |" in table  # no record
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     assert (tmp_path / "figure.png").stat().st_size > 5000
 
@@ -547,4 +548,9 @@ def test_a_training_record_keeps_each_phases_epoch_and_an_archive_reports_it(
     ]
     again = tmp_path / "again"
     assert reproduce.main(["--report-only", "--out", str(again), "--from", f"{kept}:civil"]) == 0
-    assert "| pick | 40 | civil | 1 | 0.90 | 1.00 | 0.90 |" in (again / "table.md").read_text()
+    text = (again / "table.md").read_text()
+    assert "| pick | 40 | civil | 1 | 0.90 | 1.00 | 0.90 |" in text
+    # the cell's line: successes, and phase 2's kept epoch (the weights exported)
+    assert (
+        "| pick | 40 | 0 | civil | 45/50 | 10/10 | 36/40 | 10: 0.350 / 1.500 | - | 55 s |" in text
+    )
