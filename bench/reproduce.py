@@ -246,7 +246,7 @@ SELECT_OPTIONS = {
 }
 
 
-def _number(x: float) -> float | None:
+def _number(x: float | None) -> float | None:
     return None if x is None or math.isnan(x) else x
 
 

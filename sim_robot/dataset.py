@@ -214,7 +214,6 @@ class DatasetWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.parts.mkdir(exist_ok=True)
         self._links: dict[str, list[tuple[str, str, str, int]]] = {"data": [], "play": []}
-        self._added = 0  # episodes this writer wrote
         if self.path.exists():
             self._adopt_existing()
         self._write_index()
@@ -264,7 +263,6 @@ class DatasetWriter:
         os.replace(tmp, final)
         _fsync_dir(self.parts)
         self._links[top].append((name, final.name, f"/{top}/{name}", len(episode)))
-        self._added += 1
         self._write_index()
         return name
 
@@ -289,10 +287,11 @@ class DatasetWriter:
     def consolidate(self) -> None:
         """Copy every episode into one self-contained file and remove the parts.
 
-        A finished file appended to with nothing added is put back as it was (the same
-        file, not a copy: a hard link to it still is one)."""
+        A finished file appended to with nothing added (its adopted copy the only part:
+        every episode added is a part of its own) is put back as it was, the same file,
+        not a copy, so a hard link to it still is one."""
         parts = sorted(self.parts.glob("*.h5"))
-        if not self._added and len(parts) == 1 and parts[0].name.startswith("base-"):
+        if len(parts) == 1 and parts[0].name.startswith("base-"):
             os.replace(parts[0], self.path)
             _fsync_dir(self.path.parent)
             shutil.rmtree(self.parts)
