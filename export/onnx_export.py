@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from civil.common.digest import sha256_file
 from civil.runtime import __version__
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import (
@@ -41,7 +42,6 @@ from civil.runtime.model_dir import (
     ModelDirError,
     TensorSpec,
     canonical,
-    sha256_file,
     verify,
 )
 from civil.trainer.checkpoint import Checkpoint, load_checkpoint

@@ -13,13 +13,14 @@ before anything moves; the runtime never opens a pickle or a ``.pt``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from civil.common.digest import sha256_file
 
 MODEL_FORMAT = 1
 META_FILE = "civil_model.json"
@@ -131,14 +132,6 @@ class ModelMeta:
 
     def to_json(self) -> dict[str, Any]:
         return {"common": self.common, "graphs": {k: g.to_json() for k, g in self.graphs.items()}}
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def canonical(common: dict[str, Any]) -> str:

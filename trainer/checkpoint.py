@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from civil.runtime.model_dir import sha256_file
+from civil.common.digest import sha256_file
 from civil.trainer.config import TrainConfig
 from civil.trainer.model import CivilModel
 

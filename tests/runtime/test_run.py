@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from civil.common.digest import sha256_file
 from civil.runtime.app import SHIPPED_MODEL, RunSettings, reset_robot, run
 from civil.runtime.controller import ArmController
 from civil.runtime.limits import FRANKA
-from civil.runtime.model_dir import META_FILE, ModelDirError, sha256_file, verify
+from civil.runtime.model_dir import META_FILE, ModelDirError, verify
 from civil.runtime.protocol import JointState, JointVelocityCommand
 from civil.runtime.telemetry import TelemetrySettings
 from civil.runtime.transport import Latest, open_client_session
