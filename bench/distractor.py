@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from civil.dataset.annotate import marker_readings, visible
 from civil.runtime.controller import Gripper
 from civil.runtime.policy import PolicyRunner
-from civil.sim_robot.annotate import marker_readings, visible
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import PICK_OFFSET, sample_scenario
 from civil.sim_robot.world import static_camera_pose

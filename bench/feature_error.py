@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from civil.sim_robot.dataset import Dataset
+from civil.dataset.format import Dataset
 from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.data import Frames, episode_frames, load_frames
 from civil.trainer.model import Encoders

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from civil.sim_robot.dataset import Dataset
+from civil.dataset.format import Dataset
 from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.data import load_frames, split_episodes, windows
 from civil.trainer.train import _images

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from civil.sim_robot.dataset import Dataset
+from civil.dataset.format import Dataset
 from civil.trainer.config import preset
 from civil.trainer.data import episode_frames, load_frames, split_episodes
 from civil.trainer.model import ImageEncoder

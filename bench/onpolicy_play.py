@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
+from civil.dataset.format import Dataset, DatasetError, DatasetWriter
 from civil.runtime.controller import Gripper
 from civil.runtime.policy import ModelOutputError, PolicyRunner
 from civil.sim_robot.collect import PLAY_SEED_OFFSET, Annotator, packaged_grounder, run_episode
-from civil.sim_robot.dataset import Dataset, DatasetError, DatasetWriter
 from civil.sim_robot.env import Observation, SimEnv
 from civil.sim_robot.tasks import sample_scenario
 

@@ -43,9 +43,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the other bench scri
 
 from outcomes import OUTCOMES, Moment
 
+from civil.dataset.annotate import marker_readings, visible
+from civil.dataset.format import Dataset
 from civil.runtime.controller import Gripper
-from civil.sim_robot.annotate import marker_readings, visible
-from civil.sim_robot.dataset import Dataset
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.tasks import sample_scenario
 from civil.sim_robot.world import static_camera_pose

@@ -259,7 +259,7 @@ def _parity_inputs(
     data = Path(str(ck.meta.get("dataset", "")))
     if data.is_file():
         try:
-            from civil.sim_robot.dataset import Dataset  # noqa: PLC0415
+            from civil.dataset.format import Dataset  # noqa: PLC0415
 
             with Dataset(data) as ds:
                 for name in ds.names()[:n]:

@@ -5,7 +5,7 @@
 
 Runs the scripted expert in the simulator in-process (as fast as it computes), keeps the
 successful episodes, and writes every step's images, state x, action u, marker readings b,
-the boxes of the task-relevant objects and the masks built from them (see dataset.py).
+the boxes of the task-relevant objects and the masks built from them (see civil.dataset.format).
 The task-relevant objects are the ones the prompts name (grounded with a sentence-embedding
 model) plus the objects the markers sit on.
 
@@ -37,15 +37,14 @@ from pathlib import Path
 
 import numpy as np
 
-from civil.runtime.limits import FRANKA, N_JOINTS
-from civil.sim_robot.annotate import (
+from civil.dataset.annotate import (
     boxes,
     marker_readings,
     mask_from_boxes,
     nearest_objects,
     visible,
 )
-from civil.sim_robot.dataset import (
+from civil.dataset.format import (
     CameraInfo,
     Dataset,
     DatasetError,
@@ -53,6 +52,7 @@ from civil.sim_robot.dataset import (
     DatasetWriter,
     Episode,
 )
+from civil.runtime.limits import FRANKA, N_JOINTS
 from civil.sim_robot.env import Observation, SimEnv
 from civil.sim_robot.expert import JOINT_SPEED_CAP, ScriptedExpert
 from civil.sim_robot.tasks import (
@@ -416,7 +416,7 @@ def collect(
 
 def packaged_grounder() -> Callable[[list[str], Scenario], tuple[str, ...]]:
     """Ground prompts with the sentence-embedding model shipped in a PyPI package."""
-    from civil.sim_robot.language import Grounder, LibraryObject  # noqa: PLC0415
+    from civil.dataset.language import Grounder, LibraryObject  # noqa: PLC0415
 
     grounder = Grounder()
 

@@ -27,7 +27,7 @@ import math
 import sys
 from pathlib import Path
 
-from civil.sim_robot.dataset import DatasetError
+from civil.dataset.format import DatasetError
 from civil.trainer.config import (
     ACTION_SPACES,
     CAUSAL_LOSSES,

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from civil.sim_robot.dataset import Dataset, DatasetError, DatasetMeta, expected_shapes
+from civil.dataset.format import Dataset, DatasetError, DatasetMeta, expected_shapes
 from civil.trainer.kinematics import FrankaKinematics
 
 MIN_STD = 1e-3

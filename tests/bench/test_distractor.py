@@ -38,8 +38,8 @@ def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None
 
 
 def test_true_explicit_feeds_the_policy_the_blocks_normalised_pose(distractor, monkeypatch):
+    from civil.dataset.annotate import marker_readings, visible
     from civil.runtime.policy import PolicyRunner
-    from civil.sim_robot.annotate import marker_readings, visible
     from civil.sim_robot.env import SimEnv
     from civil.sim_robot.tasks import sample_scenario
     from civil.sim_robot.world import static_camera_pose

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from civil.sim_robot.dataset import Dataset
+from civil.dataset.format import Dataset
 
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "runtime" / "models" / "pick"

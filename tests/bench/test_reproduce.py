@@ -234,7 +234,7 @@ def test_ceiling_holds_each_marker_apart(ceiling) -> None:
 
 
 def test_ceiling_reads_each_demonstrations_light(ceiling, tiny_light_dataset: Path) -> None:
-    from civil.sim_robot.dataset import Dataset
+    from civil.dataset.format import Dataset
 
     lights = ceiling.light_of_demos(tiny_light_dataset)
     with Dataset(tiny_light_dataset) as ds:
@@ -271,7 +271,7 @@ def test_ceiling_supervises_only_a_gate_that_chooses(
 def test_ceiling_can_leave_the_policy_no_choice(ceiling, tiny_light_dataset: Path) -> None:
     import torch
 
-    from civil.sim_robot.dataset import Dataset
+    from civil.dataset.format import Dataset
 
     marked = ("green button", "blue button")
     slots = ceiling.targets_of_demos(tiny_light_dataset, marked)

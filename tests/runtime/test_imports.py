@@ -2,23 +2,23 @@
 
 from __future__ import annotations
 
-import pkgutil
-import subprocess
-import sys
-
 import civil.runtime
+from tests.imports import loaded_by, modules_of
 
-FORBIDDEN = ("torch", "pybullet", "civil.trainer", "civil.sim_robot", "civil.export")
+# h5py and the dataset package are the collector's and the trainer's, not the robot's.
+FORBIDDEN = (
+    "torch",
+    "pybullet",
+    "h5py",
+    "civil.trainer",
+    "civil.sim_robot",
+    "civil.export",
+    "civil.dataset",
+)
 
 
 def test_importing_every_runtime_module_loads_neither_torch_nor_pybullet() -> None:
-    modules = [f"civil.runtime.{m.name}" for m in pkgutil.iter_modules(civil.runtime.__path__)]
+    modules = modules_of(civil.runtime)
     assert "civil.runtime.protocol" in modules and "civil.runtime.transport" in modules
-    code = (
-        "import importlib, sys\n"
-        f"for m in {modules!r}: importlib.import_module(m)\n"
-        f"bad = sorted(k for k in sys.modules if k.startswith({FORBIDDEN!r}))\n"
-        "print(','.join(bad))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "", f"runtime imported: {out.stdout.strip()}"
+    bad = loaded_by(modules, FORBIDDEN)
+    assert bad == [], f"runtime imported: {bad}"

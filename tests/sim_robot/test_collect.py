@@ -79,7 +79,7 @@ def test_collected_demonstrations_record_the_noise(tiny_pick_dataset: Path) -> N
 
 
 def test_a_controller_drives_in_the_experts_place_and_its_frames_are_annotated() -> None:
-    from civil.sim_robot.annotate import marker_readings, visible
+    from civil.dataset.annotate import marker_readings, visible
     from civil.sim_robot.collect import Annotator, run_episode
     from civil.sim_robot.env import SimEnv
     from civil.sim_robot.tasks import sample_scenario

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from civil.sim_robot.annotate import apply_mask, boxes, marker_readings, mask_from_boxes, visible
+from civil.dataset.annotate import apply_mask, boxes, marker_readings, mask_from_boxes, visible
 from civil.sim_robot.env import SimEnv
 from civil.sim_robot.expert import ScriptedExpert
 from civil.sim_robot.tasks import (

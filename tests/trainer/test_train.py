@@ -16,9 +16,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from civil.dataset.format import DatasetError
 from civil.runtime.model_dir import verify
 from civil.runtime.transport import free_endpoint
-from civil.sim_robot.dataset import DatasetError
 from civil.trainer.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -778,7 +778,7 @@ def test_each_demonstration_reached_its_target_marker(tiny_light_dataset: Path) 
     to) is the scenario's target on every demonstration; play frames have none."""
     import json
 
-    from civil.sim_robot.dataset import Dataset
+    from civil.dataset.format import Dataset
     from civil.trainer.data import Normalisation
     from civil.trainer.train import reached_markers
 

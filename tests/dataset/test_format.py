@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 import pytest
 
-from civil.sim_robot.dataset import (
+from civil.dataset.format import (
     CameraInfo,
     Dataset,
     DatasetError,
@@ -129,7 +129,7 @@ def test_civil_data_check_exits_nonzero_with_one_line_per_problem(tmp_path: Path
     writer.add(episode(5, 1))
     writer.consolidate()
     ok = subprocess.run(
-        [sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)],
+        [sys.executable, "-m", "civil.dataset.cli", "check", str(out)],
         capture_output=True,
         text=True,
     )
@@ -137,7 +137,7 @@ def test_civil_data_check_exits_nonzero_with_one_line_per_problem(tmp_path: Path
     with h5py.File(out, "a") as f:
         del f["data/demo_0/obs/markers"]
     bad = subprocess.run(
-        [sys.executable, "-m", "civil.sim_robot.data_cli", "check", str(out)],
+        [sys.executable, "-m", "civil.dataset.cli", "check", str(out)],
         capture_output=True,
         text=True,
     )
@@ -210,8 +210,8 @@ def test_appending_through_a_symbolic_link_is_refused_and_moves_nothing(tmp_path
 WRITER_SCRIPT = textwrap.dedent(
     """
     from pathlib import Path
-    from tests.sim_robot.test_dataset import episode, meta
-    from civil.sim_robot.dataset import DatasetWriter
+    from tests.dataset.test_format import episode, meta
+    from civil.dataset.format import DatasetWriter
     w = DatasetWriter(Path({out!r}), meta(), append=True)
     i = w.counts[0]
     while True:

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from civil.sim_robot.dataset import DatasetError, check, info
+from civil.dataset.format import DatasetError, check, info
 
 
 def main(argv: list[str] | None = None) -> int:

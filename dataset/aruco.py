@@ -65,7 +65,7 @@ class MarkerConfig:
     intersects them. On synthetic 640 x 480 images of a 25 mm marker at 0.4-0.6 m (about
     30 px wide, 0.7 px blur) it put corners within 0.02 px on average against 0.4 px for
     ArUco's "subpix", which sits consistently inside the square and so overestimates the
-    depth by 5-10 mm (see tests/sim_robot/test_aruco.py).
+    depth by 5-10 mm (see tests/dataset/test_aruco.py).
     """
 
     dictionary: str = "DICT_4X4_50"

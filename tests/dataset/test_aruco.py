@@ -11,15 +11,13 @@ from __future__ import annotations
 
 import functools
 import math
-import subprocess
-import sys
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import pytest
 
-from civil.sim_robot.aruco import (
+from civil.dataset.aruco import (
     FACES,
     MarkerConfig,
     MarkerCube,
@@ -518,12 +516,3 @@ def test_bad_dilation_raises_and_errors_are_value_errors() -> None:
     with pytest.raises(ValueError):
         inpaint_markers(background(), [], radius_px=0.0)
     assert issubclass(MarkerError, ValueError)
-
-
-def test_imports_without_torch_or_pybullet() -> None:
-    code = (
-        "import sys; import civil.sim_robot.aruco; "
-        "print(sorted(m for m in ('torch', 'pybullet') if m in sys.modules))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"

@@ -3,7 +3,8 @@ task-relevant objects, and the masks built from them.
 
 In the simulator the marker readings are the ground-truth poses of the marked objects in
 the static camera's frame (as in the paper's simulations); boxes come from PyBullet's
-segmentation mask. Real recordings get their readings from ``aruco.py`` instead.
+segmentation mask. Real recordings get their readings from ``civil.dataset.aruco`` instead.
+Only numpy and OpenCV are needed: a segmentation is any integer image of object ids.
 """
 
 from __future__ import annotations
