@@ -167,9 +167,9 @@ def common_meta(ck: Checkpoint, int8: bool) -> dict[str, Any]:
                 "twist_std",
             )
         },
-        "grasp_point": cfg.grasp_point,
-        "action_space": cfg.action_space,
-        "relative_markers": cfg.relative_markers,
+        "grasp_point": True,  # the model's structure (docs/decisions.md)
+        "action_space": "cartesian",
+        "relative_markers": True,
         "franka_limits": FRANKA.to_json(),
         "state_names": [f"q{i}" for i in range(1, 8)] + ["gripper_width"],
         "action_names": [f"dq{i}" for i in range(1, 8)] + ["gripper"],

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 
 from civil.common.digest import sha256_file
-from civil.trainer.config import TrainConfig
+from civil.trainer.config import RetiredSettingError, TrainConfig
 from civil.trainer.model import CivilModel
 
 CHECKPOINT_FORMAT = "civil-checkpoint"
@@ -108,6 +108,15 @@ def load_checkpoint(path: Path) -> Checkpoint:
     )
     try:
         config = TrainConfig.from_dict(json.loads(blob["config_json"]))
+    except RetiredSettingError as exc:
+        raise CheckpointError(
+            f"{path}: {CHECKPOINT_FORMAT} {CHECKPOINT_VERSION} of {exc}"
+        ) from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(
+            f"{path}: damaged civil checkpoint ({str(exc).splitlines()[0]})"
+        ) from None
+    try:
         meta = json.loads(blob["meta_json"])
         history = json.loads(blob.get("history_json", "{}"))
         model = CivilModel(config.model, with_causal=config.switches.phase2)

@@ -8,7 +8,7 @@ gathered from the encoded features.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,13 @@ class Frames:
     play: list[tuple[int, int]]  # the same for play episodes
     meta: DatasetMeta
     seen: list[bool]  # per demonstration: target region seen in training
+
+    TENSORS = ("static", "ego", "static_mask", "ego_mask", "state", "markers", "actions")
+
+    def to(self, device: torch.device) -> Frames:
+        """The frames with every tensor on ``device`` (the whole dataset, moved once)."""
+        moved = {k: getattr(self, k).to(device) for k in self.TENSORS}
+        return replace(self, **moved)
 
 
 def load_frames(path: Path, demos: int = 0, play: int = -1) -> Frames:

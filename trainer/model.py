@@ -57,14 +57,14 @@ class SpatialSoftmax(nn.Module):
 
 
 class SmallCNN(nn.Module):
-    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, a linear head.
+    """A CPU-sized encoder: strided convolutions, spatial-softmax keypoints, linear heads.
 
-    With ``pooled`` the head also sees the global average of the last feature map,
-    batch-normalised: an appearance feature (is the bulb yellow?) that varies across images
-    from initialisation on, where a keypoint's position moves by a fraction of a pixel when
-    an object of a few pixels changes colour. With ``explicit_dim`` the first that many
-    outputs (the explicit features) come from a head of their own that sees the keypoints
-    only, so where an object is does not move with how the whole image looks.
+    The head of the implicit features also sees the global average of the last feature
+    map, batch-normalised: an appearance feature (is the bulb yellow?) that varies across
+    images from initialisation on, where a keypoint's position moves by a fraction of a
+    pixel when an object of a few pixels changes colour. The first ``explicit_dim`` outputs
+    (the explicit features) come from a head of their own that sees the keypoints only, so
+    where an object is does not move with how the whole image looks.
     """
 
     def __init__(
@@ -73,7 +73,6 @@ class SmallCNN(nn.Module):
         strides: tuple[int, ...],
         keypoints: int,
         out_dim: int,
-        pooled: bool = False,
         explicit_dim: int = 0,
     ) -> None:
         super().__init__()
@@ -89,19 +88,15 @@ class SmallCNN(nn.Module):
         self.body = nn.Sequential(*layers)
         self.keypoints = nn.Conv2d(c_in, keypoints, 1)
         self.softmax = SpatialSoftmax(keypoints)
-        self.pool_norm = nn.BatchNorm1d(c_in) if pooled else None
+        self.pool_norm = nn.BatchNorm1d(c_in)
         if not 0 <= explicit_dim < out_dim:
             raise ValueError(f"explicit_dim must be in [0, {out_dim}), got {explicit_dim}")
-        split = explicit_dim if pooled else 0  # without the pooled average one head serves
-        self.explicit_head = _mlp(2 * keypoints, split) if split else None
-        head_in = 2 * keypoints + (c_in if pooled else 0)
-        self.head = _mlp(head_in, out_dim - split)
+        self.explicit_head = _mlp(2 * keypoints, explicit_dim) if explicit_dim else None
+        self.head = _mlp(2 * keypoints + c_in, out_dim - explicit_dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.body(x)
         points = self.softmax(self.keypoints(f)).float()
-        if self.pool_norm is None:
-            return self.head(points)
         pooled = self.pool_norm(f.float().mean(dim=(2, 3)))
         rest = self.head(torch.cat([points, pooled], dim=1))
         if self.explicit_head is None:
@@ -204,8 +199,7 @@ class ImageEncoder(nn.Module):
                 cfg.cnn_strides,
                 cfg.keypoints,
                 out_dim,
-                cfg.pooled,
-                explicit_dim if cfg.explicit_from_keypoints else 0,
+                explicit_dim,
             )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -252,46 +246,35 @@ class Block(nn.Module):
 
 
 class Policy(nn.Module):
-    """pi_theta and g_sigma: a window of states and features -> the action for its last step.
+    """pi_theta and g_sigma: a window of states and features -> the output for its last step.
 
-    Inputs are normalised; the output is normalised too: the action (7 joint velocities,
-    gripper) or, in the cartesian action space, the grasp point's twist and the gripper.
-    Each step has a state token, one explicit token (or one per marker), a static implicit
-    and an ego token, and with the query read-out a query token last.
+    Inputs are normalised; so is the output: the grasp point's twist (6) and the gripper.
+    Each step has a state token, an explicit token, a static implicit and an ego token.
+    With marker_select's gate (``cfg.gated``) the explicit token holds one marker's row,
+    the one of the gate's largest weight (the mean of the rows on a tie, as at the start).
     """
 
-    TOKENS = 4  # per step with one explicit token and the mean read-out
-    # marker_select's logits are this times a linear map: Adam moves a weight by about the
-    # learning rate a step, so without it 1000 steps at 1e-3 leave a gate on a +-1 light
-    # at about 0.7 / 0.3, a blend of the two positions rather than a choice. On stack's
-    # ceiling the gate put 0.81-0.93 on the target at 10 and 0.92-0.94 at 30, and test
-    # scenes went from 10/30 to 17/30 (docs/RESULTS.md, twenty-third round).
-    SELECT_GAIN = 30.0
+    TOKENS = 4  # per step
+    OUT = 7  # twist and gripper
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         d = cfg.token_dim
         self.window = cfg.window
         self.markers = cfg.markers
-        self.marker_tokens = cfg.marker_tokens
+        self.select_gain = cfg.select_gain
         self.select = None
-        self.mixture = cfg.gated and cfg.select_mixture
         if cfg.gated:  # starts at the mean of the markers
             self.select = nn.Linear(cfg.static_implicit_dim + cfg.ego_dim, cfg.markers)
             nn.init.zeros_(self.select.weight)
             nn.init.zeros_(self.select.bias)
-        self.relative = cfg.relative_markers
-        self.query = cfg.readout == "query"
-        self.tokens = self.TOKENS - 1 + cfg.explicit_tokens + int(self.query)  # per step
         self.embed_state = nn.Linear(cfg.state_token_dim, d)
         self.embed_explicit = nn.Linear(cfg.explicit_token_dim, d)
         self.embed_static = nn.Linear(cfg.static_implicit_dim, d)
         self.embed_ego = nn.Linear(cfg.ego_dim, d)
-        self.token_type = nn.Parameter(torch.zeros(self.tokens, d))
-        if self.tokens > self.TOKENS:  # tokens of one embedding, and the query: tell apart
-            nn.init.normal_(self.token_type, std=0.02)
+        self.token_type = nn.Parameter(torch.zeros(self.TOKENS, d))
         self.register_buffer("time_code", sinusoidal(cfg.window, d), persistent=False)
-        steps = torch.arange(cfg.window).repeat_interleave(self.tokens)  # timestep of each token
+        steps = torch.arange(cfg.window).repeat_interleave(self.TOKENS)  # timestep of each token
         blocked = steps[None, :] > steps[:, None]  # a token sees its own step and earlier ones
         self.register_buffer(
             "mask",
@@ -302,75 +285,74 @@ class Policy(nn.Module):
         self.ln = nn.LayerNorm(d)
         h = cfg.action_hidden
         self.action = nn.Sequential(
-            nn.Linear(d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.policy_out_dim)
+            nn.Linear(d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(), nn.Linear(h, self.OUT)
         )
 
-    def per_marker(self, explicit: torch.Tensor) -> torch.Tensor:
-        """The explicit input (B, T, 6m [+ 3m relative]) -> (B, T, tokens, *): all of it in
-        one token, or one row per marker (its 6 numbers, then its relative position)."""
-        if not self.marker_tokens:
-            return explicit[:, :, None]
-        return self.marker_rows(explicit)
+    @property
+    def mixture(self) -> bool:
+        """Whether the policy has the gate, which trains as a mixture of experts."""
+        return self.select is not None
 
     def selection(self, static: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
-        """marker_select's weights over the markers (..., m) from the implicit features."""
+        """The gate's weights over the markers (..., m) from the implicit features."""
         assert self.select is not None
-        logits = self.SELECT_GAIN * self.select(torch.cat([static, ego], dim=-1))
+        logits = self.select_gain * self.select(torch.cat([static, ego], dim=-1))
         return torch.softmax(logits, dim=-1)
 
     def marker_rows(self, explicit: torch.Tensor) -> torch.Tensor:
-        """(B, T, 6m [+ 3m]) -> (B, T, m, 6 [+ 3]): each marker's numbers in a row."""
+        """(B, T, 6m + 3m) -> (B, T, m, 9): each marker's 6 numbers, then its relative position."""
         b, t, _ = explicit.shape
         m = self.markers
         rows = explicit[..., : 6 * m].reshape(b, t, m, 6)
-        if self.relative:
-            rows = torch.cat([rows, explicit[..., 6 * m :].reshape(b, t, m, 3)], dim=-1)
-        return rows
+        return torch.cat([rows, explicit[..., 6 * m :].reshape(b, t, m, 3)], dim=-1)
 
     def forward(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
         if self.select is None:
-            return self.act(state, self.per_marker(explicit), static, ego)
+            return self.act(state, explicit, static, ego)
         weights = self.selection(static, ego)  # (B, T, m)
-        if self.mixture:  # the largest weight's row; the mean of the rows on a tie (at start)
-            top = (weights == weights.amax(dim=-1, keepdim=True)).to(weights.dtype)
-            weights = top / top.sum(dim=-1, keepdim=True)
+        top = (weights == weights.amax(dim=-1, keepdim=True)).to(weights.dtype)
+        weights = top / top.sum(dim=-1, keepdim=True)
         chosen = (weights[..., None] * self.marker_rows(explicit)).sum(dim=2)
-        return self.act(state, chosen[:, :, None], static, ego)
+        return self.act(state, chosen, static, ego)
 
     def each_marker(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """select_mixture's experts: the output with each marker's row alone in the explicit
+        """The gate's experts: the output with each marker's row alone in the explicit
         token (B, m, out), and the gate's weights at the window's last step (B, m)."""
-        rows = self.marker_rows(explicit)
-        outs = [self.act(state, rows[:, :, i : i + 1], static, ego) for i in range(self.markers)]
-        return torch.stack(outs, dim=1), self.selection(static[:, -1], ego[:, -1])
+        rows = self.marker_rows(explicit)  # (B, T, m, 9)
+        b, t, m, _ = rows.shape
+        # All experts in one pass: the batch repeated once per marker, (m*B, T, *).
+        outs = self.act(
+            state.repeat(m, 1, 1),
+            rows.permute(2, 0, 1, 3).reshape(m * b, t, -1),
+            static.repeat(m, 1, 1),
+            ego.repeat(m, 1, 1),
+        )
+        return outs.reshape(m, b, -1).transpose(0, 1), self.selection(static[:, -1], ego[:, -1])
 
     def act(
         self, state: torch.Tensor, marked: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
-        """The transformer and the action network on the explicit token(s) ``marked``
-        (B, T, tokens, *)."""
+        """The transformer and the action network on the explicit token's input ``marked``."""
         b, t, _ = state.shape  # (B, T, *)
-        parts = [
-            self.embed_state(state)[:, :, None],
-            self.embed_explicit(marked),
-            self.embed_static(static)[:, :, None],
-            self.embed_ego(ego)[:, :, None],
-        ]
-        if self.query:  # its content is its type alone
-            parts.append(state.new_zeros(b, t, 1, self.token_type.shape[1]))
-        tokens = torch.cat(parts, dim=2)  # (B, T, N, D)
+        tokens = torch.stack(
+            [
+                self.embed_state(state),
+                self.embed_explicit(marked),
+                self.embed_static(static),
+                self.embed_ego(ego),
+            ],
+            dim=2,
+        )  # (B, T, N, D)
         tokens = tokens + self.token_type + self.time_code[:t, None, :]
-        n = self.tokens
+        n = self.TOKENS
         x = tokens.reshape(b, t * n, -1)  # (B, T*N, D)
         mask = self.mask[: t * n, : t * n]
         for block in self.blocks:
             x = block(x, mask)
-        if self.query:
-            return self.action(self.ln(x[:, -1, :]))  # step t's query token
         last = self.ln(x[:, -n:, :]).mean(dim=1)  # the action token of step t: (B, D)
         return self.action(last)
 
@@ -402,10 +384,9 @@ class CivilModel(nn.Module):
     statistics of states, actions, twists, markers and grasp points as buffers.
 
     The marker network h is the identity (as in the paper): phi_explicit is compared with
-    the normalised marker readings directly. With ``cfg.grasp_point`` the state token gets
-    the grasp point computed from the joint positions by the Franka's forward kinematics;
-    with ``cfg.relative_markers`` the explicit token gets each marker's position relative
-    to it; with the cartesian action space the policy predicts the grasp point's twist and
+    the normalised marker readings directly. The state token gets the grasp point computed
+    from the joint positions by the Franka's forward kinematics, the explicit token each
+    marker's position relative to it; the policy predicts the grasp point's twist, and
     resolved-rate control inside the model turns it into joint velocities.
     """
 
@@ -425,7 +406,7 @@ class CivilModel(nn.Module):
         ):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
-        # The static camera's pose in the robot's frame (for relative_markers).
+        # The static camera's pose in the robot's frame (for the relative markers).
         self.register_buffer("base_from_static", torch.eye(4))
 
     def run_encoders(self) -> Encoders:
@@ -433,24 +414,19 @@ class CivilModel(nn.Module):
         return self.causal if self.causal is not None else self.encoders
 
     def normalise_state(self, x: torch.Tensor, grasp: torch.Tensor | None = None) -> torch.Tensor:
-        """Raw states (..., 8) -> the state token's normalised input (the joint positions
-        and gripper width, and the grasp point where the config asks for it; ``grasp`` is
-        that point (..., 3) where the caller has it already)."""
-        out = (x - self.state_mean) / self.state_std
-        if not self.cfg.grasp_point:
-            return out
+        """Raw states (..., 8) -> the state token's normalised input: the joint positions,
+        the gripper width and the grasp point (``grasp`` (..., 3) where the caller has it)."""
         if grasp is None:
             grasp = self.kinematics(x[..., :7])
+        out = (x - self.state_mean) / self.state_std
         return torch.cat([out, (grasp - self.grasp_mean) / self.grasp_std], dim=-1)
 
     def explicit_input(
         self, explicit: torch.Tensor, state: torch.Tensor, grasp: torch.Tensor | None = None
     ) -> torch.Tensor:
         """phi_explicit (..., d_b) and raw states (..., 8) -> the explicit token's input:
-        phi_explicit, and with ``relative_markers`` each marker's position minus the grasp
-        point (robot frame, in units of RELATIVE_SCALE_M)."""
-        if not self.cfg.relative_markers:
-            return explicit
+        phi_explicit, then each marker's position minus the grasp point (robot frame, in
+        units of RELATIVE_SCALE_M)."""
         if grasp is None:
             grasp = self.kinematics(state[..., :7])
         with torch.autocast(explicit.device.type, enabled=False):
@@ -465,17 +441,19 @@ class CivilModel(nn.Module):
         at = readings.reshape(*readings.shape[:-1], self.cfg.markers, 6)[..., :3]
         return at @ rot.T + shift
 
+    def policy_inputs(
+        self, state: torch.Tensor, explicit: torch.Tensor, grasp: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw states (..., 8) and phi_explicit -> the state and explicit tokens' inputs."""
+        if grasp is None:
+            grasp = self.kinematics(state[..., :7])  # once, for both tokens
+        return self.normalise_state(state, grasp), self.explicit_input(explicit, state, grasp)
+
     def policy_forward(
         self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
     ) -> torch.Tensor:
         """Raw state window (B, T, 8) and features -> the policy's normalised output."""
-        grasp = self.kinematics(state[..., :7])  # once, for both tokens
-        return self.policy(
-            self.normalise_state(state, grasp),
-            self.explicit_input(explicit, state, grasp),
-            static,
-            ego,
-        )
+        return self.policy(*self.policy_inputs(state, explicit), static, ego)
 
     def policy_error(
         self,
@@ -484,41 +462,22 @@ class CivilModel(nn.Module):
         static: torch.Tensor,
         ego: torch.Tensor,
         target: torch.Tensor,
-        route: torch.Tensor | None = None,
+        grasp: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Each window's squared error against ``policy_target``'s (B, *), averaged over
-        the outputs (B,): L_policy's terms. In training with select_mixture, the gate's
-        weighted sum of each marker's own error; otherwise that of ``policy_forward``.
-
-        ``route`` (B,), with select_mixture in training: the marker slot each window's
-        error is taken on alone, the gate's weights only where it is -1 (unknown)."""
+        the outputs (B,): L_policy's terms. In training with the gate, the gate's weighted
+        sum of each marker's own error; otherwise that of the policy's output.
+        ``grasp`` (B, T, 3): the state window's grasp points, where the caller has them."""
+        state_in, explicit_in = self.policy_inputs(state, explicit, grasp)
         if not (self.training and self.policy.mixture):
-            pred = self.policy_forward(state, explicit, static, ego)
+            pred = self.policy(state_in, explicit_in, static, ego)
             return ((pred.float() - target) ** 2).mean(dim=-1)
-        outs, weights = self.policy_experts(state, explicit, static, ego)
+        outs, weights = self.policy.each_marker(state_in, explicit_in, static, ego)
         errors = ((outs.float() - target[:, None]) ** 2).mean(dim=-1)  # (B, m)
-        weights = weights.float()
-        if route is not None:
-            slot = F.one_hot(route.clamp_min(0), self.policy.markers).to(weights.dtype)
-            weights = torch.where((route >= 0)[:, None], slot, weights)
-        return (weights * errors).sum(dim=-1)
-
-    def policy_experts(
-        self, state: torch.Tensor, explicit: torch.Tensor, static: torch.Tensor, ego: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """select_mixture's experts from a raw state window: ``Policy.each_marker``."""
-        grasp = self.kinematics(state[..., :7])
-        return self.policy.each_marker(
-            self.normalise_state(state, grasp),
-            self.explicit_input(explicit, state, grasp),
-            static,
-            ego,
-        )
+        return (weights.float() * errors).sum(dim=-1)
 
     def policy_target(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Raw states and actions (B, 8) -> what ``policy_forward`` is trained to give."""
-        if self.cfg.action_space == "joint":
-            return (action - self.action_mean) / self.action_std
         twist = self.kinematics.twist(state[..., :7], action[..., :7])
         return torch.cat(
             [
@@ -533,8 +492,6 @@ class CivilModel(nn.Module):
     ) -> torch.Tensor:
         """Raw state window (B, T, 8) and features -> raw action (B, 8): what gets exported."""
         out = self.policy_forward(state, explicit, static, ego)
-        if self.cfg.action_space == "joint":
-            return out * self.action_std + self.action_mean
         twist = out[:, :6] * self.twist_std + self.twist_mean
         q = state[:, -1, :7]
         dq = self.kinematics.joint_velocities(q, twist, self.state_mean[:7].expand_as(q))
