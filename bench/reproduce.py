@@ -1,60 +1,58 @@
 """Reproduction: CIVIL against BC and the ablations, on scenarios no one trained on.
 
-    python bench/reproduce.py [--out runs/reproduce] [--tasks pick light stack]
-                              [--demos 10 20 40] [--seeds 0 1 2]
+    python bench/reproduce.py [--preset fast|paper] [--out runs/reproduce]
+                              [--tasks pick light stack] [--demos 10 20 40] [--seeds 0 1 2]
                               [--methods civil bc explicit implicit] [--episodes 50]
-                              [--epochs N] [--threads N]
+                              [--threads N] [--retries N] [--archive DIR] [--dry-run]
     python bench/reproduce.py --report-only [--out runs/reproduce]
                               [--from DIR[:METHOD,...] ...] [--archive DIR]
 
 For each task and seed it collects the largest number of demonstrations asked for (with as
 many play episodes) once; the smaller sizes train on the first N demonstrations and the
 first N play episodes of that file (``civil-train --demos N``), so a learning curve
-compares the same demonstrations. For each (task, N, seed, method) it trains with the fast
-preset, exports, and evaluates with ``civil-eval`` on the test split, seen and unseen target
-regions reported apart. Every step is the project's own command line, run as a subprocess.
+compares the same demonstrations. For each (task, N, seed, method) it trains the named
+recipe (``civil-train --preset NAME``, nothing else about the recipe on the command line),
+exports (``civil-export``), and evaluates with ``civil-eval`` on the test split, seen and
+unseen target regions reported apart. Every step is the project's own command line, run as
+a subprocess. ``--threads`` (each training's torch threads) and ``--retries`` (episodes
+stopped by a loaded machine that each evaluation runs again) change how it runs, not what
+it trains.
 
-``--epochs`` trains every run for that many phase-1 epochs instead of the preset's
-(``civil-train --epochs``, phase 2 scaled with it); the folder records the schedule (and
-the preset's batching, ``chunk``, whether its small CNN has the pooled features and
-whether its BatchNorm statistics are recomputed before each validation, whether the
-explicit features come from the keypoints alone, and the control steps its collections
-record after success, ``civil-collect``'s per-task tail) in
-``recipe.json`` and refuses another one, so a
-resumed folder never mixes schedules. ``--threads`` sets each training's torch threads; it
-changes the speed, not the schedule, and is not recorded; nor is ``--retries``, how many
-episodes stopped by a loaded machine (stale frames, missed deadlines) each evaluation runs
-again instead of failing. ``--first-window-weight`` weighs
-each demonstration's first window in L_policy for every method (``civil-train
---first-window-weight``) and is recorded in the recipe; so are the play frames in each
-phase-1 batch for L_explicit (``--phase1-play-frames``, default the preset's; recorded
-when not 0), and ``--marker-select off|blend|mixture``, the gate on the markers for
-every method (``civil-train --[no-]marker-select [--[no-]select-mixture]``); left out,
-each method gets its preset's: the fast preset's taught mixture for civil and explicit,
-none for bc and implicit. ``--route-by-label`` (recorded) trains that mixture on the
-reached marker's expert alone (``civil-train --route-by-label``).
-Reproductions side by side may share a (task, seed): the collection of a seed's dataset holds a lock on it
-(``seedN-data.hdf5.lock``), so the second waits and then finds the file complete.
+``recipe.json`` in ``--out`` records the preset's name, its config for each method the
+folder trains (``civil.trainer.config.preset(NAME, METHOD).to_dict()``), the commit the
+folder was started at and the control steps its collections record after success
+(``civil-collect``'s per-task tail). A folder whose recorded config differs from today's
+preset is refused, naming the first field that differs, so a folder never mixes recipes.
+Reproductions side by side may share a (task, seed): the collection of a seed's dataset
+holds a lock on it (``seedN-data.hdf5.lock``), so the second waits and then finds the file
+complete.
 
 It resumes: a step whose output exists is skipped (checkpoints, exports and results are
 all written atomically), so running it again after an interruption goes on where it
 stopped, and a training cut short goes on from its last finished epoch (``civil-train
---resume``). It prints one line per step, and at the end (or with ``--report-only``, from
-whatever runs have finished) a table of mean and spread over seeds, ``summary.json``,
-``table.md`` and ``figure.png`` under ``--out``, whether the targets hold
-(``targets``: printed after the table, in ``table.md`` and ``targets.json``), and one line
-per cell: its successes and, from its training record, the kept epoch, its validation
-numbers and the training's wall time (``cells_table``).
-``--report-only --from`` reports over several folders instead (each with the methods after
-its colon, or all of them), for cells trained under different recipes (BC in one folder,
-CIVIL with the gate in another); a cell (task, demonstrations, seed, method) found in two
-of them is refused.
+--resume``). It prints how many steps are left, then one line per step; ``--dry-run``
+prints the steps without running them.
 
-Beside each finished training it writes ``<method>.train.json``: for each phase the epoch
-kept and its validation numbers, and the training's wall time. ``--archive DIR`` copies
-the recipe and every finished cell's results and training records (a few kilobytes a
-cell) to DIR in the same layout, so that a report over them (``--report-only --from DIR``)
-outlives the data, checkpoints and exports, which are too large to keep with the code.
+Beside each finished training it writes ``<method>.train.json``: the commit, the preset
+and the device (the checkpoint's ``trained_on``) it was trained with, for each phase the
+epoch kept, its validation numbers and its wall time, and the training's whole wall time.
+
+At the end (or with ``--report-only``, from whatever runs have finished) it writes a table
+of mean and spread over seeds, ``summary.json``, ``table.md`` and ``figure.png`` under
+``--out``, whether the targets hold (``targets``: printed after the table, in ``table.md``
+and ``targets.json``), and one line per cell: its successes and, from its training record,
+the kept epoch, its validation numbers and the wall time of each phase (``cells_table``).
+``--report-only --from`` reports over several folders instead (each with the methods after
+its colon, or all of them); a cell (task, demonstrations, seed, method) found in two of them
+is refused.
+
+``--archive DIR`` copies the recipe and, for each finished cell, its evaluation (with every
+episode's outcome) and training record, and for the cells of 40 demonstrations of civil
+and bc the exported ONNX model (``civil-export``'s folder, a few MB), to DIR in the same
+layout: one line per cell. With a run it archives each cell as it finishes (or is found
+finished), so a lost machine loses no result; with ``--report-only``, every finished cell
+of ``--out``. A report over an archive (``--report-only --from DIR``) outlives the data
+and checkpoints, which are too large to keep with the code.
 """
 
 from __future__ import annotations
@@ -71,10 +69,11 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from civil.sim_robot.collect import SUCCESS_TAIL
 from civil.trainer.checkpoint import CheckpointError, load_checkpoint
-from civil.trainer.config import MethodSwitches, TrainConfig
+from civil.trainer.config import PRESETS, preset
 from civil.trainer.state import StateError, load_state, state_path
 
 METHODS = ("civil", "bc", "explicit", "implicit")
@@ -87,6 +86,8 @@ PICK_MARGIN = 0.3
 SEEDS_ASKED = 3
 EVAL_SEED = 500_000  # test scenarios: the same for every method, never a collection seed
 DATA_SEED_STRIDE = 10_000  # collection seeds of one reproduction seed
+# The cells whose exported model ``--archive`` keeps (a few MB each): the published grid's.
+ARCHIVED_MODELS = {"demos": 40, "methods": ("civil", "bc")}
 
 
 @dataclass(frozen=True)
@@ -102,11 +103,36 @@ class Run:
     def label(self) -> str:
         return f"{self.task} N={self.demos} seed={self.seed} {self.method}"
 
+    @classmethod
+    def of_result(cls, path: Path) -> Run:
+        """The cell of an evaluation ``TASK/demosN/seedS/METHOD.eval.json``."""
+        seed_dir, demos_dir, task_dir = path.parent, path.parent.parent, path.parent.parent.parent
+        return cls(
+            task_dir.name,
+            int(demos_dir.name.removeprefix("demos")),
+            int(seed_dir.name.removeprefix("seed")),
+            path.name.removesuffix(".eval.json"),
+        )
+
 
 def _atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def source_commit() -> str:
+    """``git rev-parse HEAD`` of the repository this script lives in ("unknown" without)."""
+    try:
+        proc = subprocess.run(
+            ["git", "-C", str(Path(__file__).resolve().parent), "rev-parse", "HEAD"],
+            check=False,
+            capture_output=True,
+            text=True,
+        )
+    except OSError:
+        return "unknown"
+    return proc.stdout.strip() if proc.returncode == 0 and proc.stdout.strip() else "unknown"
 
 
 class Steps:
@@ -188,6 +214,10 @@ def _locked(path: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def _data_path(out: Path, task: str, seed: int) -> Path:
+    return out / task / f"seed{seed}-data.hdf5"
+
+
 def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path | None:
     """The dataset of one task and seed, collected (or completed) once per invocation.
 
@@ -195,7 +225,7 @@ def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path 
     so it also completes a file an interrupted collection left behind. The collection holds
     a lock beside the file: another reproduction reaching the same seed waits for it.
     """
-    path = steps.out / task / f"seed{seed}-data.hdf5"
+    path = _data_path(steps.out, task, seed)
     if (task, seed) in ready:
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -222,44 +252,94 @@ def dataset(steps: Steps, task: str, seed: int, demos: int, ready: set) -> Path 
     return path
 
 
-def check_recipe(out: Path, recipe: dict) -> str | None:
-    """Record the training schedule of a folder, or say why it differs from the recorded one."""
-    path = out / "recipe.json"
-    if path.exists():
-        recorded = json.loads(path.read_text())
-        if recorded.get("epochs", 0) is None:  # recorded as "the preset's" when that was 50
-            recorded["epochs"] = 50
-        if recorded != recipe:
-            return f"{out} was trained with {recorded}, not {recipe}: use another --out"
-        return None
-    out.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, json.dumps(recipe) + "\n")
+# ---------------------------------------------------------------- the recipe of a folder
+
+
+def recipe_of(name: str, methods: list[str] | tuple[str, ...], commit: str) -> dict[str, Any]:
+    """What ``recipe.json`` records for a folder that trains ``methods`` with preset ``name``."""
+    return {
+        "preset": name,
+        # through JSON, as read back from the file (tuples become lists)
+        "configs": {
+            m: json.loads(json.dumps(preset(name, m).to_dict())) for m in METHODS if m in methods
+        },
+        "commit": commit,
+        "success_tail": {task: n for task, n in SUCCESS_TAIL.items() if n},
+    }
+
+
+def _first_difference(recorded: dict, now: dict, prefix: str = "train.") -> str | None:
+    """The first field (``train.FIELD`` or ``model.FIELD``) where two configs differ."""
+    for key in [*now, *(k for k in recorded if k not in now)]:
+        old, new = recorded.get(key), now.get(key)
+        if key == "model" and isinstance(old, dict) and isinstance(new, dict):
+            found = _first_difference(old, new, "model.")
+            if found:
+                return found
+        elif key not in recorded or key not in now or old != new:
+            then = repr(old) if key in recorded else "absent"
+            return f"{prefix}{key}: {then} then, {repr(new) if key in now else 'absent'} now"
     return None
 
 
-# civil-train's options for reproduce's --marker-select
-SELECT_OPTIONS = {
-    None: (),  # the preset's
-    "off": ("--no-marker-select",),
-    "blend": ("--marker-select", "--no-select-mixture"),
-    "mixture": ("--marker-select", "--select-mixture"),
-}
+def check_recipe(out: Path, recipe: dict[str, Any]) -> str | None:
+    """Record a folder's recipe (``recipe_of``), or say in one line why the recorded one is
+    not today's. The commit may differ; a method the folder has not trained yet is added."""
+    path = out / "recipe.json"
+    if not path.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_write(path, json.dumps(recipe) + "\n")
+        return None
+    recorded = json.loads(path.read_text())
+    refuse = f"{out}: use another --out; this folder was trained "
+    if "preset" not in recorded or "configs" not in recorded:
+        return refuse + "by an earlier version of bench/reproduce.py (no preset recorded)"
+    if recorded["preset"] != recipe["preset"]:
+        return refuse + f"with the {recorded['preset']} preset, not {recipe['preset']}"
+    for method, config in recipe["configs"].items():
+        if method in recorded["configs"]:
+            diff = _first_difference(recorded["configs"][method], config)
+            if diff:
+                return refuse + f"with another {recipe['preset']} preset for {method} ({diff})"
+    if recorded.get("success_tail") != recipe["success_tail"]:
+        return refuse + (
+            f"on collections with another success tail ({recorded.get('success_tail')} then, "
+            f"{recipe['success_tail']} now)"
+        )
+    added = {m: c for m, c in recipe["configs"].items() if m not in recorded["configs"]}
+    if added:
+        recorded["configs"] = {
+            m: (recorded["configs"] | added)[m]
+            for m in METHODS
+            if m in recorded["configs"] or m in added
+        }
+        _atomic_write(path, json.dumps(recorded) + "\n")
+    return None
+
+
+# ---------------------------------------------------------------- a cell
 
 
 def _number(x: float | None) -> float | None:
     return None if x is None or math.isnan(x) else x
 
 
-def training_record(ckpt: Path) -> dict:
-    """What a cell's training kept, from its checkpoint: for each phase the epoch kept (the
-    lowest ``val_select``, as the trainer keeps it) with its validation numbers, and the
-    wall time of the whole training (resumed trainings included)."""
+def training_record(ckpt: Path, commit: str) -> dict[str, Any]:
+    """What a cell's training kept, from its checkpoint: the commit, preset and device it
+    was trained with; for each phase the epoch kept (its lowest finite ``val_select``, as
+    the trainer keeps it; the phase's last epoch where none is finite) with its validation
+    numbers, and the phase's wall time; and the whole training's wall time (resumed
+    trainings included: the history's ``seconds`` run on across a resume)."""
     ck = load_checkpoint(ckpt)
     h = ck.history
+    seconds = h.get("seconds") or []
     phases = []
+    ended = 0.0  # the wall time at the end of the phase before
     for phase in sorted(set(h.get("phase", []))):
         rows = [i for i, p in enumerate(h["phase"]) if p == phase]
-        kept = min(rows, key=lambda i: (math.isnan(h["val_select"][i]), h["val_select"][i]))
+        finite = [i for i in rows if math.isfinite(h["val_select"][i])]
+        kept = min(finite, key=lambda i: h["val_select"][i], default=rows[-1])
+        end = seconds[rows[-1]] if seconds else math.nan
         phases.append(
             {
                 "phase": phase,
@@ -275,23 +355,27 @@ def training_record(ckpt: Path) -> dict:
                     )
                     if k in h
                 },
+                "seconds": _number(end - ended),
             }
         )
-    seconds = h.get("seconds") or [float("nan")]
+        ended = end
     return {
         "method": ck.config.method,
+        "preset": ck.config.preset,
+        "commit": commit,
+        "trained_on": ck.meta.get("trained_on"),
         "sha256": ck.sha256,
-        "seconds": _number(seconds[-1]),
+        "seconds": _number(seconds[-1]) if seconds else None,
         "phases": phases,
     }
 
 
-def record_training(steps: Steps, ckpt: Path, record: Path) -> bool:
+def record_training(steps: Steps, ckpt: Path, record: Path, commit: str) -> bool:
     """``record`` (``training_record`` as JSON) beside a finished training, once."""
     if record.exists() or steps.dry_run:
         return True
     try:
-        doc = training_record(ckpt)
+        doc = training_record(ckpt, commit)
     except CheckpointError as exc:
         steps.say(f"record {ckpt}: FAILED: {exc}")
         return False
@@ -299,22 +383,26 @@ def record_training(steps: Steps, ckpt: Path, record: Path) -> bool:
     return True
 
 
-# A cell's files that ``--archive`` keeps: small, and all the report needs.
-RECORDS = ("*.eval.json", "*.train.json")
+def _outputs(out: Path, run: Run) -> dict[str, Path]:
+    """A cell's outputs, by step: checkpoint, exported model folder, evaluation."""
+    folder = run.folder(out)
+    return {
+        "train": folder / f"{run.method}.pt",
+        "export": folder / run.method,
+        "eval": folder / f"{run.method}.eval.json",
+    }
 
 
-def archive(out: Path, dest: Path) -> int:
-    """Copy ``out``'s recipe and every finished cell's records (``RECORDS``) to ``dest``, in
-    the same layout, so ``--report-only --from dest`` reports them without the checkpoints
-    and data. Returns the number of files copied."""
-    paths = [out / "recipe.json"] if (out / "recipe.json").exists() else []
-    for pattern in RECORDS:
-        paths += sorted(out.glob(f"*/demos*/seed*/{pattern}"))
-    for path in paths:
-        target = dest / path.relative_to(out)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, target)
-    return len(paths)
+def steps_left(out: Path, runs: list[Run]) -> dict[str, int]:
+    """How many steps of ``runs`` have no output yet, by kind (a collection: no file yet)."""
+    left = {"collect": 0, "train": 0, "export": 0, "eval": 0}
+    left["collect"] = sum(
+        not _data_path(out, t, s).exists() for t, s in dict.fromkeys((r.task, r.seed) for r in runs)
+    )
+    for run in runs:
+        for step, path in _outputs(out, run).items():
+            left[step] += not path.exists()
+    return left
 
 
 def one_run(
@@ -322,25 +410,19 @@ def one_run(
     run: Run,
     data: Path,
     episodes: int,
-    epochs: int | None = None,
+    preset_name: str = "fast",
     threads: int | None = None,
-    first_window_weight: float | None = None,
     retries: int = 0,
-    phase1_play_frames: int | None = None,
-    marker_select: str | None = None,
-    select_target_weight: float | None = None,
-    route_by_label: bool = False,
+    commit: str = "unknown",
 ) -> Path | None:
+    """Train, record, export and evaluate one cell; its evaluation, or None if a step
+    failed (or, in a dry run, is left)."""
     folder = run.folder(steps.out)
     folder.mkdir(parents=True, exist_ok=True)
-    ckpt, model, result = (
-        folder / f"{run.method}.pt",
-        folder / run.method,
-        folder / f"{run.method}.eval.json",
-    )
+    outputs = _outputs(steps.out, run)
+    ckpt, model, result = outputs["train"], outputs["export"], outputs["eval"]
     if not ckpt.exists() and state_path(ckpt).exists():
         steps.say(f"train {run.label()}: {_interrupted(state_path(ckpt))}")
-    trains_markers = MethodSwitches.of(run.method).marker_loss
     ok = steps.run(
         f"train {run.label()}",
         ckpt,
@@ -350,7 +432,7 @@ def one_run(
             "--method",
             run.method,
             "--preset",
-            "fast",
+            preset_name,
             "--demos",
             str(run.demos),
             "--seed",
@@ -359,28 +441,10 @@ def one_run(
             str(ckpt),
             "--no-progress",
             "--resume",  # an interrupted training goes on from its last epoch
-            *([] if epochs is None else ["--epochs", str(epochs)]),
             *([] if threads is None else ["--threads", str(threads)]),
-            *(
-                []
-                if first_window_weight is None
-                else ["--first-window-weight", str(first_window_weight)]
-            ),
-            *(
-                []
-                if phase1_play_frames is None
-                else ["--phase1-play-frames", str(phase1_play_frames)]
-            ),
-            *SELECT_OPTIONS[marker_select],
-            *(
-                ["--select-target-weight", str(select_target_weight)]
-                if select_target_weight is not None and trains_markers
-                else []
-            ),
-            *(["--route-by-label"] if route_by_label and trains_markers else []),
         ],
     )
-    ok = ok and record_training(steps, ckpt, folder / f"{run.method}.train.json")
+    ok = ok and record_training(steps, ckpt, folder / f"{run.method}.train.json", commit)
     ok = ok and steps.run(
         f"export {run.label()}", model, ["civil-export", str(ckpt), "--out", str(model)]
     )
@@ -407,6 +471,66 @@ def one_run(
         ],
     )
     return result if ok else None
+
+
+# ---------------------------------------------------------------- the archive
+
+
+def _copy(src: Path, dest: Path) -> None:
+    """Copy a file or a folder to ``dest``, replacing what is there only once it is whole."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(dest.name + ".tmp")
+    if src.is_dir():
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp)
+        shutil.rmtree(dest, ignore_errors=True)
+        tmp.rename(dest)
+    else:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dest)
+
+
+def archive_recipe(out: Path, dest: Path) -> None:
+    if (out / "recipe.json").exists():
+        _copy(out / "recipe.json", dest / "recipe.json")
+
+
+def archive_cell(out: Path, dest: Path, run: Run) -> str | None:
+    """Copy one finished cell's evaluation and training record to ``dest`` in ``out``'s
+    layout, and its exported model where it is one of ``ARCHIVED_MODELS``; one line saying
+    what was copied, or None for a cell not finished."""
+    outputs = _outputs(out, run)
+    if not outputs["eval"].exists():
+        return None
+    target = run.folder(dest)
+    copied = ["evaluation"]
+    _copy(outputs["eval"], target / outputs["eval"].name)
+    record = run.folder(out) / f"{run.method}.train.json"
+    if record.exists():
+        _copy(record, target / record.name)
+        copied.append("training record")
+    model = outputs["export"]
+    if (
+        run.demos == ARCHIVED_MODELS["demos"]
+        and run.method in ARCHIVED_MODELS["methods"]
+        and model.is_dir()
+    ):
+        _copy(model, target / model.name)
+        size = sum(p.stat().st_size for p in model.rglob("*") if p.is_file())
+        copied.append(f"ONNX model ({size / 1e6:.1f} MB)")
+    return f"archived {run.label()}: {', '.join(copied)} -> {target}"
+
+
+def archive(out: Path, dest: Path) -> list[str]:
+    """``archive_cell`` for every finished cell of ``out``, with the recipe, so that
+    ``--report-only --from dest`` reports them without the checkpoints and data."""
+    archive_recipe(out, dest)
+    lines = []
+    for path in sorted(out.glob("*/demos*/seed*/*.eval.json")):
+        line = archive_cell(out, dest, Run.of_result(path))
+        if line:
+            lines.append(line)
+    return lines
 
 
 # ---------------------------------------------------------------- the report
@@ -458,14 +582,14 @@ def collect_sources(sources: list[tuple[Path, tuple[str, ...]]]) -> list[dict]:
 def collect_results(out: Path) -> list[dict]:
     rows = []
     for path in sorted(out.glob("*/demos*/seed*/*.eval.json")):
-        seed_dir, demos_dir, task_dir = path.parent, path.parent.parent, path.parent.parent.parent
+        run = Run.of_result(path)
         doc = json.loads(path.read_text())
         rows.append(
             {
-                "task": task_dir.name,
-                "demos": int(demos_dir.name.removeprefix("demos")),
-                "seed": int(seed_dir.name.removeprefix("seed")),
-                "method": path.name.removesuffix(".eval.json"),
+                "task": run.task,
+                "demos": run.demos,
+                "seed": run.seed,
+                "method": run.method,
                 **{k: doc.get(k) for k in (*RATES, "episodes", "seen_episodes", "unseen_episodes")},
                 "training": _training(path.with_name(path.name.replace(".eval.", ".train."))),
             }
@@ -475,12 +599,19 @@ def collect_results(out: Path) -> list[dict]:
 
 def _training(record: Path) -> dict | None:
     """The model a cell evaluated, from its training record: the last phase's kept epoch
-    (the weights exported) with its validation numbers, and the wall time."""
+    (the weights exported) with its validation numbers, each phase's wall time
+    (``phase_seconds``, phase 1 first; None where a record lacks it) and the whole
+    training's (``seconds``)."""
     if not record.exists():
         return None
     doc = json.loads(record.read_text())
-    last = doc["phases"][-1] if doc.get("phases") else {}
-    return {**last, "seconds": doc.get("seconds")}
+    phases = doc.get("phases") or []
+    last = phases[-1] if phases else {}
+    return {
+        **last,
+        "phase_seconds": [p.get("seconds") for p in phases],
+        "seconds": doc.get("seconds"),
+    }
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -525,13 +656,19 @@ def _count(rate: float | None, n: int | None) -> str:
     return "-" if rate is None or not n else f"{round(rate * n)}/{n}"
 
 
+def _seconds(s: float | None) -> str:
+    return "-" if s is None else f"{s:.0f} s"
+
+
 def cells_table(rows: list[dict]) -> str:
     """One line per cell (task, demonstrations, seed, method): its successes, and the
-    training behind it where the cell has a training record."""
+    training behind it where the cell has a training record: the kept epoch and its
+    validation numbers, the wall time of each phase and of the whole training."""
     lines = [
         "| task | demos | seed | method | all | seen | unseen "
-        "| kept epoch: val action MSE / first windows | gate right (val) | training wall |",
-        "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| kept epoch: val action MSE / first windows | gate right (val) "
+        "| phase 1 wall | phase 2 wall | training wall |",
+        "| --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     order = sorted(
         rows,
@@ -542,6 +679,7 @@ def cells_table(rows: list[dict]) -> str:
         mse, first, gate, wall = (
             t.get(k) for k in ("val_action_mse", "val_policy_first", "val_gate_accuracy", "seconds")
         )
+        phase_walls = [*(t.get("phase_seconds") or []), None, None][:2]
         kept = (
             "-"
             if t.get("kept_epoch") is None
@@ -553,8 +691,9 @@ def cells_table(rows: list[dict]) -> str:
             f"| {_count(r['success_rate'], r['episodes'])} "
             f"| {_count(r['seen_success_rate'], r['seen_episodes'])} "
             f"| {_count(r['unseen_success_rate'], r['unseen_episodes'])} | {kept} "
-            f"| {'-' if gate is None else f'{gate:.3f}'} "
-            f"| {'-' if wall is None else f'{wall:.0f} s'} |"
+            f"| {'-' if gate is None else f'{gate:.3f}'} | "
+            + " | ".join(_seconds(s) for s in (*phase_walls, wall))
+            + " |"
         )
     return "\n".join(lines)
 
@@ -719,54 +858,25 @@ def report(out: Path, rows: list[dict] | None = None) -> list[dict]:
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default="fast",
+        help="the recipe every run trains (civil-train --preset; recorded in recipe.json)",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/reproduce"))
     p.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
     p.add_argument("--demos", nargs="+", type=int, default=[10, 20, 40])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--episodes", type=int, default=50, help="test episodes per evaluation")
-    p.add_argument("--epochs", type=int, help="phase-1 epochs of every run (default: the preset's)")
     p.add_argument(
         "--threads",
         type=int,
         help="torch threads of each training (default: torch's choice; 1 when two reproductions"
         " share a 2-core machine, where two trainings of 2 threads each lose much to contention)",
-    )
-    p.add_argument(
-        "--first-window-weight",
-        type=float,
-        help="weight in L_policy of each demonstration's first window, for every method "
-        "(civil-train --first-window-weight; recorded in the recipe)",
-    )
-    p.add_argument(
-        "--phase1-play-frames",
-        type=int,
-        help="play frames in each phase-1 batch for L_explicit alone, for every method "
-        "that trains markers (civil-train --phase1-play-frames; recorded in the recipe)",
-    )
-    p.add_argument(
-        "--marker-select",
-        choices=("off", "blend", "mixture"),
-        help="every method's explicit token holds one marker chosen by a gate on the implicit "
-        "features (civil-train --marker-select; mixture: and --select-mixture), or none "
-        "(off); one network for all methods (recorded in the recipe). Default: each "
-        "method's preset's (fast: the taught mixture for civil and explicit, none for bc "
-        "and implicit)",
-    )
-    p.add_argument(
-        "--select-target-weight",
-        type=float,
-        help="the weight of the gate's cross-entropy against the marker each demonstration "
-        "reached, for the methods that train markers (civil, explicit; default the preset's; "
-        "civil-train --select-target-weight; recorded in the recipe)",
-    )
-    p.add_argument(
-        "--route-by-label",
-        action="store_true",
-        help="train the gate's mixture on each window's reached marker's expert alone, for the "
-        "methods that train markers (civil-train --route-by-label; recorded in the recipe)",
     )
     p.add_argument(
         "--retries",
@@ -788,37 +898,65 @@ def main(argv: list[str] | None = None) -> int:
         "--archive",
         type=Path,
         metavar="DIR",
-        help="at the end, copy --out's recipe and each finished cell's results and training "
-        "record (the kept epochs' validation numbers, the wall time) to DIR in the same "
-        "layout: a few kilobytes a cell, enough for --report-only --from DIR",
+        help="copy the recipe and each finished cell's evaluation, training record and (40 "
+        "demonstrations, civil and bc) exported model to DIR in the same layout: with a run, "
+        "as each cell finishes; with --report-only, every finished cell of --out",
     )
     p.add_argument("--dry-run", action="store_true", help="print the steps left to run")
+    return p
+
+
+def reproduce(args: argparse.Namespace, recipe: dict[str, Any]) -> int:
+    """Run every cell the command line asks for; the number of runs that did not finish."""
+    steps = Steps(args.out, args.dry_run)
+    runs = [
+        Run(task, n, seed, method)
+        for task in args.tasks
+        for seed in args.seeds
+        for n in sorted(args.demos, reverse=True)
+        for method in args.methods
+    ]
+    left = steps_left(args.out, runs)
+    steps.say(
+        f"{sum(left.values())} steps left for {len(runs)} runs: "
+        + ", ".join(f"{n} {step}" for step, n in left.items())
+        + f" ({args.preset} preset, commit {recipe['commit'][:12]})"
+    )
+    archiving = args.archive is not None and not args.dry_run
+    if archiving:
+        archive_recipe(args.out, args.archive)
+    failed = 0
+    ready: set = set()
+    for i, run in enumerate(runs, 1):
+        print(f"--- run {i}/{len(runs)}: {run.label()}", flush=True)
+        data = dataset(steps, run.task, run.seed, max(args.demos), ready)
+        result = None
+        if data is not None:
+            result = one_run(
+                steps, run, data, args.episodes, args.preset, args.threads, args.retries,
+                recipe["commit"],
+            )  # fmt: skip
+        if result is None:
+            failed += 1
+        elif archiving:
+            steps.say(archive_cell(args.out, args.archive, run))
+    if failed:
+        print(
+            f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",
+            file=sys.stderr,
+        )
+    return failed
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     if min(args.demos) < 2 or args.episodes < 1:
         p.error("--demos must be >= 2 (one episode is held out) and --episodes >= 1")
-    if args.epochs is not None and args.epochs < 1:
-        p.error("--epochs must be >= 1")
     if args.threads is not None and args.threads < 1:
         p.error("--threads must be >= 1")
     if args.retries < 0:
         p.error("--retries must be >= 0")
-    if args.select_target_weight is not None and (
-        args.marker_select == "off" or not args.select_target_weight >= 0
-    ):
-        p.error(
-            "--select-target-weight must be >= 0 and teaches a gate: not with --marker-select off"
-        )
-    if args.route_by_label and args.marker_select in ("off", "blend"):
-        p.error("--route-by-label routes the gate's mixture: not with --marker-select off or blend")
-    given = {
-        k: getattr(args, k)
-        for k in ("first_window_weight", "phase1_play_frames")
-        if getattr(args, k) is not None
-    }
-    try:  # the trainer's own checks, before any collection
-        preset_cfg = TrainConfig(**given)  # the fast preset, with what was given
-    except ValueError as exc:
-        p.error(str(exc))
     rows = None
     if args.sources:
         if not args.report_only:
@@ -828,72 +966,15 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             p.error(str(exc))
     if not args.report_only:
-        # the phase-1 epochs the runs train for: --epochs, or the preset's
-        epochs = preset_cfg.epochs if args.epochs is None else args.epochs
-        recipe = {"epochs": epochs, "chunk": preset_cfg.chunk}
-        if args.first_window_weight is not None:  # older folders' recipes lack it
-            recipe["first_window_weight"] = args.first_window_weight
-        if args.marker_select is not None:
-            recipe["marker_select"] = args.marker_select
-        if args.select_target_weight is not None:
-            recipe["select_target_weight"] = args.select_target_weight
-        if args.route_by_label:
-            recipe["route_by_label"] = True
-        if preset_cfg.phase1_play_frames:  # folders trained before phase 1 saw play lack it
-            recipe["phase1_play_frames"] = preset_cfg.phase1_play_frames
-        if preset_cfg.model.pooled:  # folders trained before the pooled features lack it
-            recipe["pooled"] = True
-        if preset_cfg.precise_norm:  # and before precise BatchNorm
-            recipe["precise_norm"] = True
-        if preset_cfg.model.explicit_from_keypoints:  # and before the explicit head of its own
-            recipe["explicit_from_keypoints"] = True
-        tails = {task: n for task, n in SUCCESS_TAIL.items() if n}
-        if tails:  # and data collected before stack's demonstrations kept the release
-            recipe["success_tail"] = tails
+        recipe = recipe_of(args.preset, args.methods, source_commit())
         problem = check_recipe(args.out, recipe)
         if problem:
             p.error(problem)
-        steps = Steps(args.out, args.dry_run)
-        runs = [
-            Run(task, n, seed, method)
-            for task in args.tasks
-            for seed in args.seeds
-            for n in sorted(args.demos, reverse=True)
-            for method in args.methods
-        ]
-        failed = 0
-        ready: set = set()
-        for i, run in enumerate(runs, 1):
-            print(f"--- run {i}/{len(runs)}: {run.label()}", flush=True)
-            data = dataset(steps, run.task, run.seed, max(args.demos), ready)
-            if data is None:
-                failed += 1
-                continue
-            failed += (
-                one_run(
-                    steps,
-                    run,
-                    data,
-                    args.episodes,
-                    args.epochs,
-                    args.threads,
-                    args.first_window_weight,
-                    args.retries,
-                    args.phase1_play_frames,
-                    args.marker_select,
-                    args.select_target_weight,
-                    args.route_by_label,
-                )
-                is None
-            )
-        if failed:
-            print(
-                f"reproduce: {failed} of {len(runs)} runs did not finish (see {steps.log})",
-                file=sys.stderr,
-            )
+        reproduce(args, recipe)
     report(args.out, rows)
-    if args.archive:
-        print(f"archived {archive(args.out, args.archive)} files to {args.archive}")
+    if args.archive and args.report_only:
+        for line in archive(args.out, args.archive):
+            print(line)
     return 0
 
 

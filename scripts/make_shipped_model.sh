@@ -10,11 +10,10 @@ work="${1:-runs/shipped}"
 mkdir -p "$work"
 civil-collect --task pick --episodes 40 --play 40 --seed 20000 --split train --out "$work/pick.hdf5" --append
 civil-data check "$work/pick.hdf5"
-# The same data and command as the seed-2 CIVIL run of
-# `bench/reproduce.py --tasks pick --demos 40 --epochs 100 --threads 1` (docs/RESULTS.md,
-# twentieth round): collection seed 20000, training seed 2, 100 phase-1 epochs, the fast
-# preset's 24 play frames in each phase-1 batch, one thread.
-civil-train "$work/pick.hdf5" --method civil --preset fast --demos 40 --seed 2 --epochs 100 --threads 1 --out "$work/civil.pt"
+# The data and command of the seed-2 CIVIL cell of `bench/reproduce.py --tasks pick --demos 40`:
+# collection seed 20000 (40 demonstrations + 40 play), training seed 2, the fast preset as
+# it is named (nothing else about the recipe on the command line).
+civil-train "$work/pick.hdf5" --method civil --preset fast --demos 40 --seed 2 --threads 2 --out "$work/civil.pt"
 rm -rf "$work/export"
 civil-export "$work/civil.pt" --out "$work/export"
 civil-export --check "$work/export"

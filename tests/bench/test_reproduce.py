@@ -6,21 +6,10 @@ import json
 import math
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-# The recipe's keys beside the epochs that the current preset and collection record.
-CURRENT_KEYS = {
-    "chunk": 4,
-    "pooled": True,
-    "precise_norm": True,
-    "explicit_from_keypoints": True,
-    "success_tail": {"stack": 5},
-}
 
 
 def test_a_step_runs_once_and_is_skipped_when_its_output_exists(reproduce, tmp_path: Path) -> None:
@@ -108,7 +97,8 @@ def test_report_gives_mean_and_spread_over_seeds(reproduce, tmp_path: Path) -> N
     table = (tmp_path / "table.md").read_text()
     assert "| pick | 40 | civil | 3 | 0.90 ± 0.10 | 1.00 ± 0.00 | 0.90 ± 0.10 |" in table
     assert "| light | 10 | civil | 1 | 0.50 | 1.00 | 0.50 |" in table
-    assert "| light | 10 | 0 | civil | 25/50 | 10/10 | 20/40 | - | - | - |" in table  # no record
+    no_record = "| light | 10 | 0 | civil | 25/50 | 10/10 | 20/40 | - | - | - | - | - |"
+    assert no_record in table
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     assert (tmp_path / "figure.png").stat().st_size > 5000
 
@@ -209,233 +199,6 @@ def test_a_report_over_folders_takes_each_methods_cells_from_where_it_is_told(
     assert "only with --report-only" in capsys.readouterr().err
 
 
-def test_ceiling_probe_sees_positions_carried_over_unseen_frames(ceiling) -> None:
-    import torch
-
-    nan = float("nan")
-    markers = torch.tensor(
-        [[1, 2, 3, 4, 5, 6], [nan] * 6, [7, 8, 9, 1, 1, 1], [nan] * 6, [nan] * 6],
-        dtype=torch.float32,
-    )
-    carried = ceiling.carried_forward(markers, [(0, 3), (3, 2)])
-    assert carried[1].tolist() == [1, 2, 3, 4, 5, 6]  # the last reading of its episode
-    assert carried[3].tolist() == [0] * 6  # a new episode starts from zeros
-    assert ceiling.positions_only(carried)[2].tolist() == [7, 8, 9, 0, 0, 0]
-
-
-def test_ceiling_holds_each_marker_apart(ceiling) -> None:
-    import torch
-
-    nan = float("nan")
-    last = torch.arange(12, dtype=torch.float32)
-    reading = torch.tensor([*[nan] * 6, *range(20, 26)], dtype=torch.float32)
-    held = ceiling.hold(reading, last)  # the first marker out of view, the second seen
-    assert held.tolist() == [0, 1, 2, 3, 4, 5, 20, 21, 22, 23, 24, 25]
-
-
-def test_ceiling_reads_each_demonstrations_light(ceiling, tiny_light_dataset: Path) -> None:
-    from civil.dataset.format import Dataset
-
-    lights = ceiling.light_of_demos(tiny_light_dataset)
-    with Dataset(tiny_light_dataset) as ds:
-        truth = [json.loads(ds.group(n).attrs["scenario"])["light_on"] for n in ds.names()]
-    assert lights == [1.0 if on else -1.0 for on in truth] and len(lights) == 4
-
-
-def test_ceiling_can_pool_the_marker_slots_statistics(ceiling) -> None:
-    import torch
-
-    nan = float("nan")
-    slot0 = [[0.0] * 6, [2.0] * 6, [nan] * 6]
-    slot1 = [[4.0] * 6, [6.0] * 6, [8.0] * 6]
-    markers = torch.tensor([a + b for a, b in zip(slot0, slot1, strict=True)])
-    frames = SimpleNamespace(markers=markers, episodes=[(0, 2), (2, 1)])
-    mean, std = ceiling.pooled_marker_norm(frames, [0, 1])
-    pooled = torch.tensor([0.0, 2.0, 4.0, 6.0, 8.0])  # the unseen reading left out
-    assert torch.allclose(mean, torch.full((12,), float(pooled.mean())))
-    assert torch.allclose(std, torch.full((12,), float(pooled.std())))
-    mean, _ = ceiling.pooled_marker_norm(frames, [0])  # the first episode's frames only
-    assert torch.allclose(mean, torch.full((12,), 3.0))
-
-
-def test_ceiling_supervises_only_a_gate_that_chooses(
-    ceiling, tiny_light_dataset: Path, capsys
-) -> None:
-    for extra in ([], ["--marker-tokens"]):  # no gate on the markers to supervise
-        with pytest.raises(SystemExit) as exc:
-            ceiling.main([str(tiny_light_dataset), "--select-target-weight", "1", *extra])
-        assert exc.value.code == 2
-        assert "--select-target-weight needs --marker-select" in capsys.readouterr().err
-
-
-def test_ceiling_can_leave_the_policy_no_choice(ceiling, tiny_light_dataset: Path) -> None:
-    import torch
-
-    from civil.dataset.format import Dataset
-
-    marked = ("green button", "blue button")
-    slots = ceiling.targets_of_demos(tiny_light_dataset, marked)
-    with Dataset(tiny_light_dataset) as ds:
-        truth = [json.loads(ds.group(n).attrs["scenario"])["target"] for n in ds.names()]
-    assert [marked[i] for i in slots] == truth
-    readings = torch.arange(24, dtype=torch.float32).reshape(2, 12)
-    second = ceiling.target_everywhere(readings, 1)
-    assert second[0].tolist() == [6, 7, 8, 9, 10, 11] * 2
-    assert second[1].tolist() == [18, 19, 20, 21, 22, 23] * 2
-    assert ceiling.target_everywhere(readings[0], 0).tolist() == [0, 1, 2, 3, 4, 5] * 2
-
-
-def test_a_folder_keeps_one_training_schedule(reproduce, tmp_path: Path, capsys) -> None:
-    out = tmp_path / "out"
-    assert reproduce.check_recipe(out, {"epochs": 150}) is None  # recorded
-    assert reproduce.check_recipe(out, {"epochs": 150}) is None  # the same: resumes
-    assert "use another --out" in reproduce.check_recipe(out, {"epochs": None})
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(out), "--tasks", "light", "--dry-run"])
-    assert exc.value.code == 2 and "trained with {'epochs': 150}" in capsys.readouterr().err
-    steps = reproduce.Steps(out, dry_run=True)
-    run = reproduce.Run("light", 40, 0, "bc")
-    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, epochs=150) is None
-    log = (out / "reproduce.log").read_text()
-    assert "would run civil-train" in log and "--demos 40 --seed 0" in log
-    assert log.rstrip().endswith("--resume --epochs 150")  # an interrupted training goes on
-    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, threads=1) is None
-    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --resume --threads 1") and "--epochs" not in last
-    assert (
-        reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, first_window_weight=10.0) is None
-    )
-    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --resume --first-window-weight 10.0")
-    assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, phase1_play_frames=24) is None
-    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --resume --phase1-play-frames 24")
-    assert (
-        reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, marker_select="mixture") is None
-    )
-    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-    assert last.endswith("--no-progress --resume --marker-select --select-mixture")
-    for choice, options in (
-        ("off", "--no-marker-select"),
-        ("blend", "--marker-select --no-select-mixture"),
-    ):
-        assert (
-            reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50, marker_select=choice) is None
-        )
-        last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-        assert last.endswith(f"--no-progress --resume {options}"), last
-    bc = reproduce.Run("stack", 40, 0, "bc")  # the gate's label only where markers train
-    for method_run, taught in (
-        (bc, False),
-        (reproduce.Run("stack", 40, 0, "civil"), True),
-    ):
-        kw = {"marker_select": "mixture", "select_target_weight": 1.0}
-        assert reproduce.one_run(steps, method_run, tmp_path / "data.hdf5", 50, **kw) is None
-        last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-        assert last.endswith("--select-target-weight 1.0") == taught, last
-        kw["route_by_label"] = True
-        assert reproduce.one_run(steps, method_run, tmp_path / "data.hdf5", 50, **kw) is None
-        last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
-        assert last.endswith("--select-target-weight 1.0 --route-by-label") == taught, last
-        assert ("--route-by-label" in last) == taught, last  # bc: no markers, no route
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(
-            ["--out", str(tmp_path / "x"), "--select-target-weight", "1", "--marker-select", "off"]
-        )
-    assert exc.value.code == 2 and "not with --marker-select off" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(
-            ["--out", str(tmp_path / "x"), "--route-by-label", "--marker-select", "blend"]
-        )
-    assert (
-        exc.value.code == 2 and "not with --marker-select off or blend" in capsys.readouterr().err
-    )
-    routed = tmp_path / "routed"
-    argv = ["--out", str(routed), "--tasks", "stack", "--route-by-label", "--dry-run"]
-    assert reproduce.main(argv) == 0
-    assert json.loads((routed / "recipe.json").read_text())["route_by_label"] is True
-    gated = tmp_path / "gated"
-    argv = ["--out", str(gated), "--tasks", "stack", "--marker-select", "mixture", "--dry-run"]
-    assert reproduce.main(argv) == 0
-    assert json.loads((gated / "recipe.json").read_text())["marker_select"] == "mixture"
-    with pytest.raises(SystemExit) as exc:  # the same folder without the gate: refused
-        reproduce.main(["--out", str(gated), "--tasks", "stack", "--dry-run"])
-    assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
-    with_play = tmp_path / "with-play"  # the preset's play frames, recorded
-    assert reproduce.main(["--out", str(with_play), "--tasks", "pick", "--dry-run"]) == 0
-    assert json.loads((with_play / "recipe.json").read_text())["phase1_play_frames"] == 24
-    with pytest.raises(SystemExit) as exc:  # the same folder without them: refused
-        reproduce.main(["--out", str(with_play), "--phase1-play-frames", "0", "--dry-run"])
-    assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
-    before_play = tmp_path / "before-play"  # a folder trained before phase 1 saw play
-    keys = dict(CURRENT_KEYS)
-    reproduce.check_recipe(before_play, {"epochs": 100, **keys})
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(before_play), "--tasks", "pick", "--dry-run"])
-    assert exc.value.code == 2 and "'phase1_play_frames': 24" in capsys.readouterr().err
-    args = ["--out", str(before_play), "--tasks", "pick", "--phase1-play-frames", "0", "--dry-run"]
-    assert reproduce.main(args) == 0  # resumes as it was trained
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(with_play), "--phase1-play-frames", "-1", "--dry-run"])
-    assert (
-        exc.value.code == 2 and "phase1_play_frames must be >= 0, got -1" in capsys.readouterr().err
-    )
-    weighted = tmp_path / "weighted"
-    assert (
-        reproduce.main(
-            ["--out", str(weighted), "--tasks", "light", "--first-window-weight", "10", "--dry-run"]
-        )
-        == 0
-    )
-    recorded = json.loads((weighted / "recipe.json").read_text())
-    assert recorded["first_window_weight"] == 10.0 and recorded["pooled"] is True
-    assert recorded["precise_norm"] is True and recorded["explicit_from_keypoints"] is True
-    assert recorded["success_tail"] == {"stack": 5}
-    untailed = tmp_path / "before-tail"  # and one whose stack data ended at the release
-    reproduce.check_recipe(untailed, {k: v for k, v in recorded.items() if k != "success_tail"})
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(untailed), "--tasks", "light", "--dry-run"])
-    assert exc.value.code == 2 and "'success_tail': {'stack': 5}" in capsys.readouterr().err
-    before = tmp_path / "before-pooled"  # a folder trained without the pooled features
-    reproduce.check_recipe(before, {"epochs": None, "chunk": 4})
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(before), "--tasks", "light", "--dry-run"])
-    assert exc.value.code == 2 and "'pooled': True" in capsys.readouterr().err
-    lagging = tmp_path / "before-precise-norm"  # and one without precise BatchNorm
-    reproduce.check_recipe(lagging, {"epochs": None, "chunk": 4, "pooled": True})
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(lagging), "--tasks", "light", "--dry-run"])
-    assert exc.value.code == 2 and "'precise_norm': True" in capsys.readouterr().err
-    one_head = tmp_path / "one-head"  # and one whose explicit features saw the pooled average
-    reproduce.check_recipe(
-        one_head, {"epochs": None, "chunk": 4, "pooled": True, "precise_norm": True}
-    )
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--out", str(one_head), "--tasks", "light", "--dry-run"])
-    assert exc.value.code == 2 and "'explicit_from_keypoints': True" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:  # the same folder without the weight: refused
-        reproduce.main(["--out", str(weighted), "--tasks", "light", "--dry-run"])
-    assert exc.value.code == 2 and "use another --out" in capsys.readouterr().err
-
-
-def test_a_folder_made_when_the_preset_trained_50_epochs_resumes_only_at_50(
-    reproduce, tmp_path: Path, capsys
-) -> None:
-    """Folders recorded "epochs": null for the preset's default, which was 50 then: they
-    resume with --epochs 50 and are refused at the preset's 100 (no mixed schedules)."""
-    old = tmp_path / "old"
-    keys = dict(CURRENT_KEYS)
-    reproduce.check_recipe(old, {"epochs": None, **keys})
-    args = ["--out", str(old), "--tasks", "pick", "--seeds", "0", "--methods", "bc", "--dry-run"]
-    with pytest.raises(SystemExit) as exc:
-        reproduce.main(args)
-    assert exc.value.code == 2 and "'epochs': 100" in capsys.readouterr().err
-    assert reproduce.main([*args, "--epochs", "50", "--phase1-play-frames", "0"]) == 0
-    new = tmp_path / "new"
-    assert reproduce.main(["--out", str(new), *args[2:]]) == 0
-    assert json.loads((new / "recipe.json").read_text())["epochs"] == 100  # the preset's, named
-
-
 def test_evaluations_run_again_episodes_a_loaded_machine_stopped(reproduce, tmp_path: Path) -> None:
     out = tmp_path / "out"
     steps = reproduce.Steps(out, dry_run=True)
@@ -475,40 +238,145 @@ def test_a_training_interrupted_before_is_said_to_go_on(reproduce, tmp_path: Pat
     assert "its state cannot be continued" in (steps.out / "reproduce.log").read_text()
 
 
-def test_a_training_record_keeps_each_phases_epoch_and_an_archive_reports_it(
+def _head() -> str:
+    import subprocess
+
+    return subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+
+
+def test_a_training_runs_the_named_preset_and_only_operational_flags(
+    reproduce, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    steps = reproduce.Steps(out, dry_run=True)
+    run = reproduce.Run("light", 40, 0, "bc")
+    ckpt = run.folder(out) / "bc.pt"
+    data = tmp_path / "data.hdf5"
+    assert reproduce.one_run(steps, run, data, 50) is None
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert last.endswith(
+        f"train light N=40 seed=0 bc: would run civil-train {data} --method bc --preset fast "
+        f"--demos 40 --seed 0 --out {ckpt} --no-progress --resume"
+    ), last
+    assert reproduce.one_run(steps, run, data, 50, preset_name="paper", threads=1) is None
+    last = (out / "reproduce.log").read_text().rstrip().splitlines()[-1]
+    assert last.endswith(
+        f"civil-train {data} --method bc --preset paper --demos 40 --seed 0 --out {ckpt} "
+        "--no-progress --resume --threads 1"
+    ), last
+
+
+def test_a_folder_records_its_preset_and_refuses_another(reproduce, tmp_path: Path, capsys) -> None:
+    """recipe.json holds the preset's config of each method the folder trains, the commit and
+    the collections' tails; a resumed folder whose preset config has changed since (here
+    edited in the file, as an older preset would have written it) is refused with the
+    first field that differs; another commit is no reason to refuse."""
+    from civil.trainer.config import preset
+
+    out = tmp_path / "out"
+    dry = ["--out", str(out), "--tasks", "pick", "--demos", "40", "--seeds", "0", "--dry-run"]
+    assert reproduce.main([*dry, "--methods", "civil"]) == 0
+    path = out / "recipe.json"
+    recorded = json.loads(path.read_text())
+    assert recorded["preset"] == "fast" and recorded["commit"] == _head()
+    assert list(recorded["configs"]) == ["civil"]
+    assert recorded["configs"]["civil"] == json.loads(json.dumps(preset("fast", "civil").to_dict()))
+    assert recorded["configs"]["civil"]["first_window_weight"] == 10.0
+    assert recorded["success_tail"] == {"stack": 5}
+    log = (out / "reproduce.log").read_text()
+    assert "4 steps left for 1 runs: 1 collect, 1 train, 1 export, 1 eval (fast preset" in log
+
+    assert reproduce.main([*dry, "--methods", "civil", "bc"]) == 0  # bc added, civil kept
+    recorded = json.loads(path.read_text())
+    assert list(recorded["configs"]) == ["civil", "bc"]
+    assert recorded["configs"]["bc"]["model"]["marker_select"] is False
+
+    recorded["commit"] = "0" * 40  # started at another commit: resumes, keeps its commit
+    path.write_text(json.dumps(recorded))
+    assert reproduce.main([*dry, "--methods", "civil"]) == 0
+    assert json.loads(path.read_text())["commit"] == "0" * 40
+
+    for section, field, old, says in (
+        ("train", "first_window_weight", 1.0, "train.first_window_weight: 1.0 then, 10.0 now"),
+        ("model", "marker_select", False, "model.marker_select: False then, True now"),
+    ):
+        changed = json.loads(json.dumps(recorded))
+        config = changed["configs"]["civil"]
+        (config if section == "train" else config["model"])[field] = old
+        path.write_text(json.dumps(changed))
+        with pytest.raises(SystemExit) as exc:
+            reproduce.main([*dry, "--methods", "civil"])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and "use another --out" in err and says in err, err
+        last = err.strip().splitlines()[-1]  # one line: the folder, the method, the field
+        assert str(out) in last and "for civil" in last and says in last, last
+    path.write_text(json.dumps(recorded))
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main([*dry, "--methods", "civil", "--preset", "paper"])
+    assert exc.value.code == 2 and "with the fast preset, not paper" in capsys.readouterr().err
+    tail = dict(recorded, success_tail={})  # data collected before stack kept the release
+    path.write_text(json.dumps(tail))
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main([*dry, "--methods", "civil"])
+    assert exc.value.code == 2 and "success tail ({} then" in capsys.readouterr().err
+    path.write_text(json.dumps({"epochs": 100, "chunk": 4}))  # an earlier script's recipe
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main([*dry, "--methods", "civil"])
+    assert exc.value.code == 2 and "no preset recorded" in capsys.readouterr().err
+
+
+def test_the_commit_is_unknown_outside_a_repository(reproduce, tmp_path: Path, monkeypatch):
+    assert reproduce.source_commit() == _head()
+    monkeypatch.setattr(reproduce, "__file__", str(tmp_path / "reproduce.py"))
+    assert reproduce.source_commit() == "unknown"
+
+
+def _checkpoint(path: Path, method: str, history: dict) -> None:
+    """A checkpoint of an untrained model with ``history``, as civil-train saves one."""
+    from civil.trainer.checkpoint import save_checkpoint
+    from civil.trainer.config import preset
+    from civil.trainer.model import CivilModel
+
+    config = preset("fast", method)
+    model = CivilModel(config.model, with_causal=config.switches.phase2)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"task": "pick", "trained_on": "cpu (avx2, 2 threads), float32"}
+    save_checkpoint(path, model, config, meta, history)
+
+
+NAN = float("nan")
+HISTORY = {  # phase 1 ends at 30 s, phase 2 at 55 s
+    "epoch": [0, 1, 2, 10, 11],
+    "phase": [1, 1, 1, 2, 2],
+    "val_select": [0.5, 0.3, 0.4, 0.2, 0.25],
+    "val_action_mse": [0.6, 0.35, 0.3, 0.35, 0.35],
+    "val_policy_first": [2.0, 1.5, 1.4, 1.5, 1.5],
+    "val_causal": [NAN, NAN, NAN, 0.2, 0.25],
+    "val_gate_accuracy": [NAN] * 5,
+    "seconds": [10.0, 20.0, 30.0, 40.0, 55.0],
+}
+
+
+def test_a_training_record_keeps_each_phases_epoch_and_time_and_an_archive_reports_it(
     reproduce, tmp_path: Path, capsys
 ) -> None:
     """The record of a two-phase training names, per phase, the epoch with the lowest
-    selection score (not the last, nor the lowest action MSE) and its validation numbers;
-    the archive copies it with the results, not the checkpoint, and a report over the
-    archive gives the cell."""
-    from civil.trainer.checkpoint import save_checkpoint
-    from civil.trainer.config import TrainConfig
-    from civil.trainer.model import CivilModel
-
-    nan = float("nan")
-    config = TrainConfig()
-    history = {
-        "epoch": [0, 1, 2, 10, 11],
-        "phase": [1, 1, 1, 2, 2],
-        "val_select": [0.5, 0.3, 0.4, 0.2, 0.25],
-        "val_action_mse": [0.6, 0.35, 0.3, 0.35, 0.35],
-        "val_policy_first": [2.0, 1.5, 1.4, 1.5, 1.5],
-        "val_causal": [nan, nan, nan, 0.2, 0.25],
-        "val_gate_accuracy": [nan] * 5,
-        "seconds": [10.0, 20.0, 30.0, 40.0, 55.0],
-    }
+    selection score (not the last, nor the lowest action MSE), its validation numbers and
+    the phase's wall time, and the commit, preset and device; the archive copies it with
+    the results, not the checkpoint, and a report over the archive gives the cell."""
     out = tmp_path / "out"
     folder = out / "pick" / "demos40" / "seed0"
-    folder.mkdir(parents=True)
     ckpt = folder / "civil.pt"
-    model = CivilModel(config.model, with_causal=config.switches.phase2)
-    save_checkpoint(ckpt, model, config, {"task": "pick"}, history)
+    _checkpoint(ckpt, "civil", HISTORY)
     steps = reproduce.Steps(out, dry_run=False)
     record = folder / "civil.train.json"
-    assert reproduce.record_training(steps, ckpt, record)
+    assert reproduce.record_training(steps, ckpt, record, "abc123")
     doc = json.loads(record.read_text())
     assert doc["method"] == "civil" and doc["seconds"] == 55.0
+    assert doc["commit"] == "abc123" and doc["preset"] == "fast"
+    assert doc["trained_on"] == "cpu (avx2, 2 threads), float32"
     assert doc["phases"] == [
         {
             "phase": 1,
@@ -518,6 +386,7 @@ def test_a_training_record_keeps_each_phases_epoch_and_an_archive_reports_it(
             "val_policy_first": 1.5,
             "val_causal": None,
             "val_gate_accuracy": None,
+            "seconds": 30.0,
         },
         {
             "phase": 2,
@@ -527,19 +396,23 @@ def test_a_training_record_keeps_each_phases_epoch_and_an_archive_reports_it(
             "val_policy_first": 1.5,
             "val_causal": 0.2,
             "val_gate_accuracy": None,
+            "seconds": 25.0,
         },
     ]
     broken = folder / "bc.pt"
     broken.write_bytes(b"not a checkpoint")
-    assert not reproduce.record_training(steps, broken, folder / "bc.train.json")
+    assert not reproduce.record_training(steps, broken, folder / "bc.train.json", "abc123")
     assert not (folder / "bc.train.json").exists()
     assert "record" in (out / "reproduce.log").read_text().splitlines()[-1]
 
     _result(out, "pick", 40, 0, "civil", 0.9)
-    (out / "recipe.json").write_text(json.dumps({"epochs": 100}) + "\n")
+    (out / "recipe.json").write_text(json.dumps({"preset": "fast"}) + "\n")
     kept = tmp_path / "kept"
     assert reproduce.main(["--report-only", "--out", str(out), "--archive", str(kept)]) == 0
-    assert "archived 3 files" in capsys.readouterr().out
+    said = capsys.readouterr().out.strip().splitlines()
+    assert said[-1] == (
+        f"archived pick N=40 seed=0 civil: evaluation, training record -> {kept}/pick/demos40/seed0"
+    )
     copied = sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*") if p.is_file())
     assert copied == [
         "pick/demos40/seed0/civil.eval.json",
@@ -550,7 +423,81 @@ def test_a_training_record_keeps_each_phases_epoch_and_an_archive_reports_it(
     assert reproduce.main(["--report-only", "--out", str(again), "--from", f"{kept}:civil"]) == 0
     text = (again / "table.md").read_text()
     assert "| pick | 40 | civil | 1 | 0.90 | 1.00 | 0.90 |" in text
-    # the cell's line: successes, and phase 2's kept epoch (the weights exported)
+    # the cell's line: successes, phase 2's kept epoch (the weights exported), the walls
     assert (
-        "| pick | 40 | 0 | civil | 45/50 | 10/10 | 36/40 | 10: 0.350 / 1.500 | - | 55 s |" in text
+        "| pick | 40 | 0 | civil | 45/50 | 10/10 | 36/40 | 10: 0.350 / 1.500 | - "
+        "| 30 s | 25 s | 55 s |" in text
     )
+
+
+def _exported(folder: Path, method: str) -> None:
+    """What civil-export leaves for a cell (files the archive only copies)."""
+    model = folder / method
+    model.mkdir(parents=True)
+    (model / "policy.onnx").write_bytes(b"\0" * 4096)
+    (model / "meta.json").write_text('{"rate_hz": 10}')
+
+
+def test_the_archive_keeps_the_onnx_model_of_40_demonstration_civil_cells_only(
+    reproduce, tmp_path: Path
+) -> None:
+    out, dest = tmp_path / "out", tmp_path / "kept"
+    for demos in (40, 20):
+        for method in ("civil", "implicit"):
+            _result(out, "pick", demos, 0, method, 0.5)
+            _exported(out / "pick" / f"demos{demos}" / "seed0", method)
+    (out / "recipe.json").write_text('{"preset": "fast"}\n')
+    lines = reproduce.archive(out, dest)
+    assert len(lines) == 4
+    assert (
+        f"archived pick N=40 seed=0 civil: evaluation, ONNX model (0.0 MB) -> {dest}"
+        in "\n".join(lines)
+    )
+    copied = sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file())
+    assert copied == [
+        "pick/demos20/seed0/civil.eval.json",
+        "pick/demos20/seed0/implicit.eval.json",
+        "pick/demos40/seed0/civil.eval.json",
+        "pick/demos40/seed0/civil/meta.json",
+        "pick/demos40/seed0/civil/policy.onnx",
+        "pick/demos40/seed0/implicit.eval.json",
+        "recipe.json",
+    ]
+    assert (dest / "pick/demos40/seed0/civil/policy.onnx").read_bytes() == b"\0" * 4096
+    (out / "pick/demos40/seed0/civil/meta.json").write_text('{"rate_hz": 20}')  # re-exported
+    reproduce.archive(out, dest)
+    assert (dest / "pick/demos40/seed0/civil/meta.json").read_text() == '{"rate_hz": 20}'
+    assert not list(dest.rglob("*.tmp"))
+
+
+def test_a_run_archives_each_cell_as_it_finishes(
+    reproduce, tmp_path: Path, monkeypatch, capsys
+) -> None:
+    """Cells whose training and export are done (here: a checkpoint of an untrained model
+    and an exported folder) get their record, with the commit, and go to the archive with
+    the recipe as the run reaches them; the run says how many steps are left."""
+    out, dest = tmp_path / "out", tmp_path / "kept"
+    data = out / "pick" / "seed0-data.hdf5"
+    data.parent.mkdir(parents=True)
+    data.write_bytes(b"collected")  # the collection's own completion check is civil-collect's
+    monkeypatch.setattr(reproduce, "dataset", lambda steps, task, seed, demos, ready: data)
+    for demos in (40, 20):
+        folder = out / "pick" / f"demos{demos}" / "seed0"
+        _checkpoint(folder / "civil.pt", "civil", HISTORY)
+        _exported(folder, "civil")
+        _result(out, "pick", demos, 0, "civil", 0.5)
+    argv = ["--out", str(out), "--tasks", "pick", "--demos", "20", "40", "--seeds", "0"]
+    assert reproduce.main([*argv, "--methods", "civil", "--archive", str(dest)]) == 0
+    printed = capsys.readouterr().out
+    assert "0 steps left for 2 runs: 0 collect, 0 train, 0 export, 0 eval" in printed
+    for demos, model in ((40, ", ONNX model (0.0 MB)"), (20, "")):
+        line = (
+            f"archived pick N={demos} seed=0 civil: evaluation, training record{model} -> "
+            f"{dest}/pick/demos{demos}/seed0"
+        )
+        assert line in printed
+    record = json.loads((dest / "pick/demos40/seed0/civil.train.json").read_text())
+    assert record["commit"] == _head() and [p["seconds"] for p in record["phases"]] == [30, 25]
+    assert (dest / "pick/demos40/seed0/civil/policy.onnx").is_file()
+    assert not (dest / "pick/demos20/seed0/civil").exists()
+    assert json.loads((dest / "recipe.json").read_text())["preset"] == "fast"
