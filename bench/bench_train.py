@@ -1,24 +1,33 @@
-"""Benchmark training throughput of the CIVIL model on this machine's CPU.
+"""Benchmark training on this machine: one step of each kind, and whole trainings.
 
-    python bench/bench_train.py [--steps 6] [--data data/pick40.hdf5 --full] [--json]
+    python bench/bench_train.py [--steps 6] [--presets fast paper] [--json]
+    python bench/bench_train.py --end-to-end DATA.hdf5 [--demos 40] [--threads 2]
+                                [--methods civil bc] [--baseline-epochs 2] [--json]
 
-Phase-1 training steps (encoders + policy, forward and backward, AdamW) on batches built
-the way the trainer builds them (the preset's windows of k+1 = 5 steps in the preset's
-chunks, each frame encoded once), for the fast and the paper presets, in bfloat16 autocast with
-channels_last and in plain float32, side by side in one run. Reported: samples (windows)
-per second, median over the timed steps after a warm-up step. ``--chunk N ...``: the fast
-preset in bf16 again with chunks of N windows (more demonstrations per batch, more frames
-to encode).
+Steps: phase 1 end to end (encoders + policy, forward and backward, AdamW) on a batch built
+the way the trainer builds it (the preset's windows of k+1 steps in its chunks, each frame
+encoded once, with the preset's play frames for L_explicit); the policy alone on cached
+features (phase 1's later epochs); and phase 2 (the causal encoders against cached targets).
+Synthetic images at the cameras' sizes; float32, and bfloat16 autocast too where this CPU
+computes it natively. Medians over the timed steps after a warm-up step, side by side.
 
-With ``--full``, also the wall time of a whole ``fast`` training (both phases) of the
-``civil`` method on ``--data``.
+End to end: the wall time of ``civil-train DATA --preset fast`` per method, as a user runs
+it (a subprocess), with each phase's time from the checkpoint's history: phase 1's
+end-to-end epochs, its policy epochs, and phase 2. Beside it, the recipe as it stood before
+the policy's epochs on cached features (every phase-1 epoch end to end, 100 of them, and
+20 phase-2 epochs): trained for ``--baseline-epochs`` phase-1 epochs and one phase-2 epoch,
+its median epoch times extrapolated to the whole schedule (marked as such).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -26,73 +35,162 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from civil.trainer.config import preset
-from civil.trainer.data import make_batch
+from civil.trainer.checkpoint import load_checkpoint
+from civil.trainer.config import TrainConfig, preset
+from civil.trainer.data import Frames, make_batch
+from civil.trainer.device import Device, cpu_capability, native_bf16
+from civil.trainer.features import encode
+from civil.trainer.losses import Phase1, Phase2
 from civil.trainer.model import CivilModel
-from civil.trainer.train import Phase1, _autocast, native_bf16
+
+STATIC_HW, EGO_HW = (200, 200), (84, 84)  # the simulator's cameras
+BASELINE = {"encoder_epochs": 0, "epochs": 100, "phase2_epochs": 20}  # before cached features
 
 
-def synthetic_batch(history: int, windows: int, chunk: int) -> tuple[np.ndarray, int]:
+def synthetic_rows(history: int, windows: int, chunk: int) -> np.ndarray:
     """Window rows as the trainer's chunked sampler makes them, over fake episodes."""
     rows = []
-    n_chunks = windows // chunk
-    for c in range(n_chunks):
-        start = c * 1000
+    for c in range(windows // chunk):
         steps = np.arange(chunk) + 10
-        rows.append(start + np.maximum(steps[:, None] + np.arange(-history, 1)[None, :], 0))
-    rows = np.concatenate(rows)
-    return rows, int(rows.max()) + 1
+        rows.append(c * 100 + np.maximum(steps[:, None] + np.arange(-history, 1)[None, :], 0))
+    return np.concatenate(rows)
 
 
-class _Frames:
-    def __init__(
-        self, n: int, static_hw: tuple[int, int], ego_hw: tuple[int, int], marker_dim: int
-    ) -> None:
-        g = torch.Generator().manual_seed(0)
-        self.static = torch.randint(0, 255, (n, *static_hw, 3), dtype=torch.uint8, generator=g)
-        self.ego = torch.randint(0, 255, (n, *ego_hw, 3), dtype=torch.uint8, generator=g)
-        self.state = torch.randn(n, 8, generator=g)
-        self.actions = torch.randn(n, 8, generator=g)
-        self.markers = torch.randn(n, marker_dim, generator=g)
+def synthetic_frames(n: int, marker_dim: int) -> Frames:
+    g = torch.Generator().manual_seed(0)
+    return Frames(
+        static=torch.randint(0, 255, (n, *STATIC_HW, 3), dtype=torch.uint8, generator=g),
+        ego=torch.randint(0, 255, (n, *EGO_HW, 3), dtype=torch.uint8, generator=g),
+        static_mask=torch.ones(n, *STATIC_HW, dtype=torch.uint8),
+        ego_mask=torch.ones(n, *EGO_HW, dtype=torch.uint8),
+        state=torch.randn(n, 8, generator=g) * 0.1,
+        markers=torch.randn(n, marker_dim, generator=g),
+        actions=torch.randn(n, 8, generator=g) * 0.1,
+        episodes=[(c * 100, 100) for c in range(n // 100)],
+        play=[],
+        meta=None,  # type: ignore[arg-type]  # no step reads it
+        seen=[],
+    )
 
 
-def throughput(
-    preset_name: str, bf16: bool, steps: int, chunk: int | None = None
-) -> dict[str, float]:
-    cfg = replace(preset(preset_name, "civil"), bf16=bf16)
-    if chunk is not None:
-        cfg = replace(cfg, chunk=chunk)
-    model = CivilModel(cfg.model, with_causal=False)
-    if bf16:
-        model = model.to(memory_format=torch.channels_last)
-    rows, n = synthetic_batch(cfg.model.history, cfg.batch_windows, cfg.chunk)
-    batch = make_batch(rows)
-    # Only the frames the batch uses are materialised.
-    frames = _Frames(n, (200, 200), (84, 84), cfg.model.marker_dim)
-    phase1 = Phase1(model, marker_loss=True)
-    params = list(model.encoders.parameters()) + list(model.policy.parameters())
-    opt = torch.optim.AdamW(params, lr=cfg.lr)
-    idx = torch.from_numpy(batch.frames)
-    s, e = frames.static[idx], frames.ego[idx]
+def _timed(step, steps: int) -> float:
     times = []
     for i in range(steps + 1):
         t0 = time.perf_counter()
-        with _autocast(bf16):
-            lp, le, _ = phase1(s, e, batch, frames)
-        loss = lp + le
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        step()
         if i:
             times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
+    return statistics.median(times)
+
+
+def step_times(cfg: TrainConfig, steps: int) -> dict[str, float]:
+    """Median seconds of one step of each kind for ``cfg`` (its bf16 as given)."""
+    device = Device(torch.device("cpu"), cfg.bf16)
+    model = CivilModel(cfg.model, with_causal=True)
+    if cfg.bf16:
+        model = model.to(memory_format=torch.channels_last)
+    rows = synthetic_rows(cfg.model.history, cfg.batch_windows, cfg.chunk)
+    batch = make_batch(rows)
+    n_frames = len(batch.frames) + cfg.phase1_play_frames
+    frames = synthetic_frames(int(rows.max()) + 100 + n_frames, cfg.model.marker_dim)
+    losses = Phase1(model, frames, True, cfg.detach_explicit, cfg.first_window_weight, None, 0.0)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
+    extra = np.arange(len(frames.state) - cfg.phase1_play_frames, len(frames.state))
+    shown = torch.from_numpy(np.concatenate([batch.frames, extra]))
+    s, e = frames.static[shown], frames.ego[shown]
+
+    def joint() -> None:
+        with device.autocast():
+            lp, le, _ = losses(batch, s, e, extra if len(extra) else None)
+        opt.zero_grad(set_to_none=True)
+        (lp + le).backward()
+        opt.step()
+
+    cache = encode(model.encoders, frames, batch.frames, True, device, 4, cfg.shift_px)
+
+    def policy() -> None:
+        which = np.random.default_rng(0).integers(4, size=len(batch.frames))
+        with device.autocast():
+            lp, _, _ = losses(batch, cached=cache.take(batch.frames, which))
+        opt.zero_grad(set_to_none=True)
+        lp.backward()
+        opt.step()
+
+    p2 = Phase2(model, True)
+    idx = np.arange(cfg.batch_windows)
+    targets = cache.take(batch.frames[: cfg.batch_windows])
+    s2, e2 = frames.static[torch.from_numpy(idx)], frames.ego[torch.from_numpy(idx)]
+
+    def phase2() -> None:
+        with device.autocast():
+            lc, le = p2(s2, e2, targets, frames.markers[torch.from_numpy(idx)])
+        opt.zero_grad(set_to_none=True)
+        (lc + le).backward()
+        opt.step()
+
     return {
-        "samples_per_s": len(rows) / med,
-        "frames_per_s": len(batch.frames) / med,
-        "step_s_median": med,
+        "phase1_end_to_end_s": _timed(joint, steps),
+        "phase1_policy_cached_s": _timed(policy, steps),
+        "phase2_s": _timed(phase2, steps),
         "windows_per_batch": len(rows),
-        "frames_per_batch": len(batch.frames),
+        "frames_per_batch": len(batch.frames) + len(extra),
     }
+
+
+def _phase_times(history: dict[str, list[float]], cfg: TrainConfig) -> dict[str, float]:
+    """Seconds spent in phase 1's end-to-end epochs, its policy epochs, and phase 2."""
+    ends = [0.0, *history["seconds"]]
+    out = {"phase1_end_to_end_s": 0.0, "phase1_policy_s": 0.0, "phase2_s": 0.0}
+    joint = cfg.encoder_epochs or cfg.epochs
+    for i, (phase, epoch) in enumerate(zip(history["phase"], history["epoch"], strict=True)):
+        dt = ends[i + 1] - ends[i]
+        if phase == 2:
+            out["phase2_s"] += dt
+        elif epoch < joint:
+            out["phase1_end_to_end_s"] += dt
+        else:
+            out["phase1_policy_s"] += dt
+    return out
+
+
+def end_to_end(data: Path, method: str, demos: int, threads: int) -> dict[str, float]:
+    """One ``civil-train`` run (a subprocess); wall time and phase times, seconds."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / f"{method}.pt"
+        argv = [
+            sys.executable, "-m", "civil.trainer", str(data), "--method", method,
+            "--preset", "fast", "--demos", str(demos), "--threads", str(threads),
+            "--out", str(out), "--no-progress",
+        ]  # fmt: skip
+        t0 = time.perf_counter()
+        subprocess.run(argv, check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        wall = time.perf_counter() - t0
+        ck = load_checkpoint(out)
+        return {"wall_s": wall, **_phase_times(ck.history, ck.config)}
+
+
+def baseline(data: Path, method: str, demos: int, threads: int, epochs: int) -> dict[str, float]:
+    """The recipe before cached features, extrapolated from ``epochs`` phase-1 epochs and
+    one phase-2 epoch to 100 + 20."""
+    short = {"encoder_epochs": 0, "epochs": epochs, "phase2_epochs": 1}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / f"{method}.pt"
+        argv = [
+            sys.executable, "-m", "civil.trainer", str(data), "--method", method,
+            "--preset", "fast", "--demos", str(demos), "--threads", str(threads),
+            "--out", str(out), "--no-progress",
+        ]  # fmt: skip
+        for k, v in short.items():
+            argv += ["--set", f"train.{k}={v}"]
+        subprocess.run(argv, check=True)
+        h = load_checkpoint(out).history
+    ends = [0.0, *h["seconds"]]
+    per = {1: [], 2: []}
+    for i, phase in enumerate(h["phase"]):
+        per[phase].append(ends[i + 1] - ends[i])
+    p1 = statistics.median(per[1]) * BASELINE["epochs"]
+    p2 = statistics.median(per[2]) * BASELINE["phase2_epochs"] if per[2] else 0.0
+    return {"wall_s": p1 + p2, "phase1_end_to_end_s": p1, "phase1_policy_s": 0.0, "phase2_s": p2}
 
 
 def main() -> None:
@@ -100,71 +198,47 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--steps", type=int, default=6)
-    p.add_argument("--data", type=Path, help="a pick dataset for --full")
-    p.add_argument(
-        "--full", action="store_true", help="also time a whole fast civil training on --data"
-    )
-    p.add_argument(
-        "--chunk",
-        type=int,
-        nargs="*",
-        default=[16],
-        help="also the fast preset in bf16 with these chunk sizes (civil-train --chunk; "
-        "default 16, the preset's before the seventh round)",
-    )
-    p.add_argument(
-        "--presets",
-        nargs="+",
-        choices=("fast", "paper"),
-        default=["fast", "paper"],
-        help="which presets to time (default both)",
-    )
+    p.add_argument("--presets", nargs="+", choices=("fast", "paper"), default=["fast"])
+    p.add_argument("--end-to-end", type=Path, metavar="DATA", help="time whole trainings")
+    p.add_argument("--demos", type=int, default=40)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--methods", nargs="+", default=["civil", "bc"])
+    p.add_argument("--baseline-epochs", type=int, default=2, help="0: no baseline rows")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    torch.set_num_threads(args.threads)
     native = native_bf16()
-    print(f"native bfloat16 on this CPU: {'yes' if native else 'no (emulated)'}")
-    results: dict[str, dict[str, float]] = {}
-    for name in args.presets:
-        for bf16 in (True, False):
-            key = f"{name} {'bf16+channels_last' if bf16 else 'float32'}"
-            results[key] = throughput(
-                name, bf16, args.steps if name == "fast" else max(2, args.steps // 2)
+    print(f"CPU {cpu_capability()}, native bfloat16: {'yes' if native else 'no (emulated)'}")
+    out: dict = {"cpu": cpu_capability(), "native_bf16": native, "threads": args.threads}
+    if args.end_to_end is None:
+        rows = {}
+        for name in args.presets:
+            for bf16 in (False, True) if native else (False,):
+                cfg = replace(preset(name, "civil"), bf16=bf16)
+                steps = args.steps if name == "fast" else max(2, args.steps // 2)
+                rows[f"{name} {'bf16' if bf16 else 'float32'}"] = step_times(cfg, steps)
+        print(f"{'step (s, median)':<18}{'phase 1 e2e':>14}{'policy cached':>15}{'phase 2':>10}")
+        for k, v in rows.items():
+            print(
+                f"{k:<18}{v['phase1_end_to_end_s']:>14.3f}{v['phase1_policy_cached_s']:>15.4f}"
+                f"{v['phase2_s']:>10.3f}"
             )
-            if name == "fast" and bf16:
-                for chunk in args.chunk:
-                    results[f"{key} chunk {chunk}"] = throughput(name, bf16, args.steps, chunk)
-    print(f"{'configuration':<32}{'samples/s':>12}{'frames/s':>12}{'step (s)':>12}")
-    for k, v in results.items():
-        print(
-            f"{k:<32}{v['samples_per_s']:>12.1f}{v['frames_per_s']:>12.1f}{v['step_s_median']:>12.3f}"
-        )
-    for name in args.presets:
-        ratio = (
-            results[f"{name} bf16+channels_last"]["samples_per_s"]
-            / results[f"{name} float32"]["samples_per_s"]
-        )
-        print(f"{name}: bf16 is {ratio:.2f}x float32")
-    for chunk in args.chunk if "fast" in args.presets else []:
-        ratio = (
-            results["fast bf16+channels_last"]["step_s_median"]
-            / results[f"fast bf16+channels_last chunk {chunk}"]["step_s_median"]
-        )
-        print(f"fast bf16: a step with chunks of {chunk} runs at {ratio:.2f}x the preset's speed")
-    out: dict = {"native_bf16": native, "throughput": results}
-    if args.full:
-        if args.data is None:
-            p.error("--full needs --data")
-        from civil.trainer.train import train  # noqa: PLC0415
-
-        t0 = time.perf_counter()
-        result = train(args.data, preset("fast", "civil"))
-        wall = time.perf_counter() - t0
-        best = min(v for v in result.history["val_action_mse"] if np.isfinite(v))
-        print(
-            f"fast civil training on {args.data}: {wall:.0f} s wall, best validation action MSE {best:.4f}"
-        )
-        out["fast_civil_wall_s"] = wall
-        out["fast_civil_best_val_mse"] = best
+        out["steps"] = rows
+    else:
+        rows = {}
+        for method in args.methods:
+            rows[f"{method} fast"] = end_to_end(args.end_to_end, method, args.demos, args.threads)
+            if args.baseline_epochs:
+                rows[f"{method} before (extrapolated)"] = baseline(
+                    args.end_to_end, method, args.demos, args.threads, args.baseline_epochs
+                )
+        print(f"{'training (s)':<28}{'wall':>9}{'p1 e2e':>9}{'p1 policy':>11}{'phase 2':>9}")
+        for k, v in rows.items():
+            print(
+                f"{k:<28}{v['wall_s']:>9.0f}{v['phase1_end_to_end_s']:>9.0f}"
+                f"{v['phase1_policy_s']:>11.0f}{v['phase2_s']:>9.0f}"
+            )
+        out["end_to_end"] = rows
     if args.json:
         print(json.dumps(out))
 
