@@ -33,19 +33,18 @@ import torch
 from civil.dataset.format import Dataset
 from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.data import Frames, episode_frames, load_frames
+from civil.trainer.images import frame_images
 from civil.trainer.model import Encoders
-from civil.trainer.train import masked
 
 
 def features(
     enc: Encoders, frames: Frames, idx: np.ndarray, use_mask: bool
 ) -> tuple[torch.Tensor, ...]:
+    """The encoders' features of frames ``idx`` (masked images y' or unmasked y), 256
+    frames at a time."""
     out = []
     for i in range(0, len(idx), 256):
-        t = torch.from_numpy(idx[i : i + 256])
-        s, e = frames.static[t], frames.ego[t]
-        if use_mask:
-            s, e = masked(s, frames.static_mask[t]), masked(e, frames.ego_mask[t])
+        s, e = frame_images(frames, idx[i : i + 256], use_mask)
         with torch.no_grad():
             out.append(enc(s, e))
     return tuple(torch.cat(parts) for parts in zip(*out, strict=True))

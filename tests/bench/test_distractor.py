@@ -121,6 +121,7 @@ def test_feature_error_reports_both_encoders_per_split(
         "fast",
         "civil",
         epochs=1,
+        encoder_epochs=0,  # the one epoch end to end
         phase2_epochs=1,
         batch_windows=64,
         static_size=(48, 48),
