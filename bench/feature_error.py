@@ -14,8 +14,9 @@ camera frame): 1 is exact, 0 no better than the training mean.
 These are recorded frames. The frames of a model's own rollouts can differ from them: a
 pick model whose explicit error was 16-24 mm here was 150 mm off in closed loop. For the
 error in closed loop, run ``bench/distractor.py`` on the exported model (its
-``marker_error_mm_median``). Play episodes that a model drove (``bench/onpolicy_play.py``)
-are reported apart, as ``rollouts``; ``--play N`` loads N play episodes instead of the
+``marker_error_mm_median``). Play episodes that a model drove (their ``driven_by``
+attribute; the tag research-r30's ``bench/onpolicy_play.py`` recorded them) are reported
+apart, as ``rollouts``; ``--play N`` loads N play episodes instead of the
 number the checkpoint trained on (-1: all), so a model can be measured on rollouts it
 never saw.
 """

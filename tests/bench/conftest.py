@@ -43,11 +43,6 @@ def bench_train() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
-def ceiling() -> ModuleType:
-    return load_bench("policy_ceiling")
-
-
-@pytest.fixture(scope="module")
 def distractor() -> ModuleType:
     return load_bench("distractor")
 
@@ -58,40 +53,10 @@ def feature_error() -> ModuleType:
 
 
 @pytest.fixture(scope="module")
-def explicit_probe() -> ModuleType:
-    return load_bench("explicit_probe")
-
-
-@pytest.fixture(scope="module")
 def outcomes() -> ModuleType:
     return load_bench("outcomes")
 
 
 @pytest.fixture(scope="module")
-def first_decision() -> ModuleType:
-    return load_bench("first_decision")
-
-
-@pytest.fixture(scope="module")
-def light_probe() -> ModuleType:
-    return load_bench("light_probe")
-
-
-@pytest.fixture(scope="module")
-def gate_probe() -> ModuleType:
-    return load_bench("gate_probe")
-
-
-@pytest.fixture(scope="module")
 def success_map() -> ModuleType:
     return load_bench("success_map")
-
-
-@pytest.fixture(scope="module")
-def choice_cue() -> ModuleType:
-    return load_bench("choice_cue")
-
-
-@pytest.fixture(scope="module")
-def onpolicy_play() -> ModuleType:
-    return load_bench("onpolicy_play")

@@ -1,6 +1,5 @@
-"""The diagnostic probes: where a gripper closing counts and real rollouts of the
-shipped model (distractor.py); encoder position errors per split (feature_error.py); the
-explicit encoder trained alone (explicit_probe.py)."""
+"""The diagnostics: where a gripper closing counts and real rollouts of the shipped model
+(distractor.py); encoder position errors per split (feature_error.py)."""
 
 from __future__ import annotations
 
@@ -141,18 +140,61 @@ def test_feature_error_reports_both_encoders_per_split(
         assert len(row["f_psi_r2_xyz"]) == 3 and all(v <= 1.0 for v in row["f_psi_r2_xyz"])
 
 
-def test_explicit_probe_fits_the_training_markers(
-    explicit_probe, tiny_pick_dataset: Path, capsys
+@pytest.fixture(scope="module")
+def rollout_data(tiny_pick_dataset: Path, tmp_path_factory) -> Path:
+    """A copy of the tiny pick dataset with its 2 play episodes added again as a model's
+    rollouts (``driven_by``, as a rollout records it): 2 expert play episodes, then 2
+    driven ones."""
+    import shutil
+
+    from civil.dataset.format import Dataset, DatasetWriter
+
+    out = tmp_path_factory.mktemp("rollouts") / "pick+rollouts.hdf5"
+    shutil.copyfile(tiny_pick_dataset, out)
+    with Dataset(tiny_pick_dataset) as ds:
+        meta = ds.meta
+        play = [ds.episode(n, play=True) for n in ds.names(play=True)]
+    writer = DatasetWriter(out, meta, append=True)
+    for ep in play:
+        ep.attrs["driven_by"] = str(ROOT / "runtime" / "models" / "pick")
+        writer.add(ep, play=True)
+    writer.consolidate()
+    return out
+
+
+def test_feature_error_reports_the_rollouts_apart(
+    feature_error, rollout_data: Path, tmp_path: Path, capsys
 ) -> None:
-    argv = [str(tiny_pick_dataset), "--steps", "40", "--frames", "16", "--demos", "6", "--json"]
-    assert explicit_probe.main([*argv, "--threads", "0"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert out["batch"] == "random" and len(out["train_r2"]) == 6
-    # 40 steps of L_explicit alone, 16 frames each, fit the block's x on the training frames.
-    assert out["train_r2"][0] > 0.5, out
-    with pytest.raises(SystemExit) as exc:
-        explicit_probe.main([str(tiny_pick_dataset), "--frames", "0", "--json"])
-    assert exc.value.code == 2 and "--frames must be at least 1, got 0" in capsys.readouterr().err
-    chunked = [str(tiny_pick_dataset), "--steps", "5", "--demos", "6", "--json"]
-    assert explicit_probe.main([*chunked, "--batch", "chunked"]) == 0
-    assert json.loads(capsys.readouterr().out)["batch"] == "chunked"
+    from civil.dataset.format import Dataset
+    from civil.trainer.checkpoint import save_checkpoint
+    from civil.trainer.config import preset
+    from civil.trainer.train import train
+
+    cfg = preset(
+        "fast",
+        "civil",
+        demos=6,
+        play=2,  # the expert's play only
+        epochs=1,
+        encoder_epochs=0,  # the one epoch end to end
+        phase2_epochs=1,
+        batch_windows=64,
+        static_size=(48, 48),
+        ego_size=(32, 32),
+        precise_norm=False,
+        phase1_play_frames=0,
+    )
+    result = train(rollout_data, cfg)
+    ckpt = tmp_path / "m.pt"
+    save_checkpoint(ckpt, result.model, result.config, result.meta, result.history)
+    assert feature_error.driven_play(rollout_data, 4) == [False, False, True, True]
+    with Dataset(rollout_data) as ds:
+        lengths = [len(ds.episode(n, play=True)) for n in ds.names(play=True)]
+    argv = [str(ckpt), str(rollout_data), "--json"]
+    assert feature_error.main(argv) == 0  # the checkpoint's 2 play episodes: the expert's
+    assert "rollouts" not in json.loads(capsys.readouterr().out)["splits"]
+    assert feature_error.main([*argv, "--play", "-1"]) == 0
+    splits = json.loads(capsys.readouterr().out)["splits"]
+    assert splits["play"]["frames"] == sum(lengths[:2])
+    assert splits["rollouts"]["frames"] == sum(lengths[2:])
+    assert np.isfinite(splits["rollouts"]["c_lambda_median_mm"])

@@ -3,13 +3,10 @@ whether it followed the toy block's colour instead of the light."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-from civil.trainer.data import load_frames
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -98,45 +95,3 @@ def test_a_pick_model_is_refused_with_a_one_line_error(outcomes, capsys) -> None
         outcomes.main([str(ROOT / "runtime" / "models" / "pick"), "--episodes", "1"])
     assert exc.value.code == 2
     assert "a pick model" in capsys.readouterr().err
-
-
-def test_the_first_step_heads_for_the_object_its_velocity_points_at_more(first_decision) -> None:
-    hand = np.array([[0.3, 0.0], [0.3, 0.0], [0.3, 0.0]])
-    target = np.array([[0.5, 0.15], [0.5, -0.15], [0.5, 0.15]])
-    other = np.array([[0.5, -0.15], [0.5, 0.15], [0.5, -0.15]])
-    # Straight ahead but a little to +y; the same to +y toward an object at -y; -y.
-    v = np.array([[0.2, 0.03], [0.2, 0.03], [0.1, -0.05]])
-    heads = first_decision.heads_for_target(v, hand, target, other)
-    assert heads.tolist() == [True, False, False]
-    # The speed does not matter, only the direction.
-    assert first_decision.heads_for_target(10 * v, hand, target, other).tolist() == heads.tolist()
-
-
-def test_light_probe_trains_and_reports_held_out_accuracy(
-    light_probe, tiny_light_dataset: Path, capsys
-) -> None:
-    argv = [str(tiny_light_dataset), "--steps", "3", "--demos", "4", "--json"]
-    assert light_probe.main(argv) == 0
-    out = json.loads(capsys.readouterr().out)
-    for key in ("train_accuracy", "val_accuracy", "play_accuracy"):
-        assert 0.0 <= out[key] <= 1.0
-    labels = light_probe.light_labels(tiny_light_dataset, load_frames(tiny_light_dataset, 4))
-    assert set(np.unique(labels)) <= {0.0, 1.0}
-
-
-def test_gate_probe_reads_the_first_windows_and_the_light(
-    gate_probe, tiny_light_dataset: Path, tiny_pick_dataset: Path, capsys
-) -> None:
-    frames = load_frames(tiny_light_dataset, 0, 0)
-    side = gate_probe._Side(tiny_light_dataset)
-    assert int(side.first.sum()) == len(frames.episodes)  # one first window per demonstration
-    starts = [s for s, _ in frames.episodes]
-    assert set(side.rows[side.first.numpy(), -1].tolist()) == set(starts)
-    assert set(side.light.unique().tolist()) <= {-1.0, 1.0}
-    data = str(tiny_light_dataset)
-    assert gate_probe.main([data, data, "--epochs", "1", "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)["rows"]
-    assert [r["features"] for r in rows] == list(gate_probe.FEATURES)
-    assert all(np.isfinite(r["train_first_mse"]) and r["test_first_mse"] >= 0 for r in rows)
-    with pytest.raises(SystemExit, match="not light"):
-        gate_probe.main([str(tiny_pick_dataset), data, "--epochs", "1", "--features", "none"])
