@@ -40,23 +40,3 @@ def reproduce() -> ModuleType:
 @pytest.fixture(scope="module")
 def bench_train() -> ModuleType:
     return load_bench("bench_train")
-
-
-@pytest.fixture(scope="module")
-def distractor() -> ModuleType:
-    return load_bench("distractor")
-
-
-@pytest.fixture(scope="module")
-def feature_error() -> ModuleType:
-    return load_bench("feature_error")
-
-
-@pytest.fixture(scope="module")
-def outcomes() -> ModuleType:
-    return load_bench("outcomes")
-
-
-@pytest.fixture(scope="module")
-def success_map() -> ModuleType:
-    return load_bench("success_map")

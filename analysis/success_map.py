@@ -1,7 +1,8 @@
 """Where on the table a policy succeeds: success against the target's distance from the
 regions the training scenarios used, from ``civil-eval --json`` results.
 
-    python bench/success_map.py EVAL.json [EVAL.json ...] [--task pick] [--plot PATH] [--json]
+    python -m civil.analysis.success_map EVAL.json [EVAL.json ...] [--task pick] [--plot PATH]
+                                         [--json]
 
 Each file is one evaluation (``civil-eval --json`` output, as bench/reproduce.py keeps it
 in ``<method>.eval.json``), which lists every episode with the scenario's seed and where its
@@ -121,7 +122,9 @@ def plot(runs: list[tuple[str, str, list[dict]]], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m civil.analysis.success_map", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("evals", type=Path, nargs="+")
     p.add_argument("--task", choices=TASKS, default="pick", help="when the path does not say")
     p.add_argument("--plot", type=Path, help="PNG of each evaluation's episodes on the table")

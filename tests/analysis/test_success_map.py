@@ -1,4 +1,4 @@
-"""success_map.py: episodes binned by the target's distance from the seen regions."""
+"""civil.analysis.success_map: episodes binned by the target's distance from the seen regions."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
+
+from civil.analysis import success_map
 
 
 def _write(path: Path, episodes: list[tuple[float, float, bool]]) -> Path:
@@ -16,7 +18,7 @@ def _write(path: Path, episodes: list[tuple[float, float, bool]]) -> Path:
 
 
 def test_episodes_fall_in_the_bin_of_their_distance_and_methods_pool(
-    success_map, tmp_path: Path, capsys
+    tmp_path: Path, capsys
 ) -> None:
     # pick's seen regions: x 0.40-0.55, |y| 0.12-0.25
     a = _write(
@@ -43,9 +45,7 @@ def test_episodes_fall_in_the_bin_of_their_distance_and_methods_pool(
     assert (tmp_path / "m.png").stat().st_size > 1000
 
 
-def test_an_evaluation_without_episodes_is_refused_in_one_line(
-    success_map, tmp_path: Path, capsys
-) -> None:
+def test_an_evaluation_without_episodes_is_refused_in_one_line(tmp_path: Path, capsys) -> None:
     old = tmp_path / "old.eval.json"
     old.write_text(json.dumps({"success_rate": 0.5, "episodes": 2}))
     assert success_map.main([str(old)]) == 2
@@ -58,7 +58,7 @@ def test_an_evaluation_without_episodes_is_refused_in_one_line(
 
 
 @pytest.mark.parametrize("task", ["pick", "light", "stack"])
-def test_every_task_has_seen_regions_that_its_seen_scenarios_stand_in(success_map, task) -> None:
+def test_every_task_has_seen_regions_that_its_seen_scenarios_stand_in(task) -> None:
     from civil.sim_robot.tasks import sample_scenario
 
     for seed in range(40):

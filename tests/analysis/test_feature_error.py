@@ -1,5 +1,5 @@
-"""The diagnostics: where a gripper closing counts and real rollouts of the shipped model
-(distractor.py); encoder position errors per split (feature_error.py)."""
+"""civil.analysis.feature_error: encoder position errors per kind of recorded frame, the
+driven play episodes apart."""
 
 from __future__ import annotations
 
@@ -9,72 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from civil.analysis import feature_error
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_closing_is_put_on_the_nearest_spot_within_reach(distractor) -> None:
-    red, green = np.array([0.5, 0.1]), np.array([0.45, -0.2])
-    classify = distractor.classify
-    assert classify(None, red, green) == "never"
-    assert classify(np.array([0.51, 0.11]), red, green) == "red"
-    assert classify(np.array([0.45, -0.18]), red, green) == "green"
-    assert classify(np.array([0.60, 0.10]), red, green) == "red+offset"  # the training offset
-    assert classify(np.array([0.55, 0.10]), red, green) == "elsewhere"  # 5 cm from either
-    ball = np.array([0.40, 0.0])
-    assert classify(np.array([0.41, 0.01]), red, green, ball) == "ball"  # the target's colour
-    assert classify(np.array([0.41, 0.01]), red, green) == "elsewhere"  # a scene without it
-
-
-def test_probe_runs_the_shipped_model_and_summarises(distractor, capsys) -> None:
-    model = ROOT / "runtime" / "models" / "pick"
-    assert distractor.main([str(model), "--episodes", "3", "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)[str(model)]
-    assert summary["episodes"] == 3
-    assert sum(summary[f"closed_{k}"] for k in distractor.OUTCOMES) == pytest.approx(1.0)
-    # The shipped model's explicit features place the block within a few centimetres in
-    # most episodes (the current model: 9 mm median on these three, all of them successes).
-    assert summary["marker_error_mm_median"] < 50
-
-
-def test_true_explicit_feeds_the_policy_the_blocks_normalised_pose(distractor, monkeypatch):
-    from civil.dataset.annotate import marker_readings, visible
-    from civil.runtime.policy import PolicyRunner
-    from civil.sim_robot.env import SimEnv
-    from civil.sim_robot.tasks import sample_scenario
-    from civil.sim_robot.world import static_camera_pose
-
-    class Recording(PolicyRunner):
-        def __init__(self, *a) -> None:
-            super().__init__(*a)
-            self.pushed: list[np.ndarray] = []
-
-        def push(self, state, static, ego) -> None:
-            self.pushed.append(static.explicit)
-            super().push(state, static, ego)
-
-    runner = Recording(ROOT / "runtime" / "models" / "pick")
-    norm = {k: np.asarray(v) for k, v in runner.meta.common["normalisation"].items()}
-    monkeypatch.setattr(distractor, "MAX_STEPS", 3)
-    env = SimEnv(render=True)
-    try:
-        obs = env.reset(sample_scenario("pick", "test", 500000))
-        block = env.world.objects["red block"]
-        truth = marker_readings(
-            [env.world.object_pose("red block")],
-            visible(obs.static_seg, [block]),
-            static_camera_pose(),
-        )
-        encoded = runner.encode_static(obs.static).explicit
-        distractor.rollout(env, runner, 500000, true_explicit=True)
-    finally:
-        env.close()
-    assert not np.isnan(truth).any()  # the block is in view at the start
-    want = (truth - norm["marker_mean"]) / norm["marker_std"]
-    np.testing.assert_allclose(runner.pushed[0], want, rtol=1e-5, atol=1e-5)
-    assert not np.allclose(runner.pushed[0], encoded, atol=1e-3)  # not the encoder's output
-
-
-def test_position_error_is_in_millimetres_over_seen_markers(feature_error) -> None:
+def test_position_error_is_in_millimetres_over_seen_markers() -> None:
     import torch
 
     from civil.trainer.config import ModelConfig
@@ -90,7 +30,7 @@ def test_position_error_is_in_millimetres_over_seen_markers(feature_error) -> No
     np.testing.assert_allclose(err, [10.0], rtol=1e-4)  # the unseen row does not count
 
 
-def test_position_r2_is_one_when_exact_and_zero_at_the_mean(feature_error) -> None:
+def test_position_r2_is_one_when_exact_and_zero_at_the_mean() -> None:
     import torch
 
     from civil.trainer.config import ModelConfig
@@ -108,7 +48,7 @@ def test_position_r2_is_one_when_exact_and_zero_at_the_mean(feature_error) -> No
 
 
 def test_feature_error_reports_both_encoders_per_split(
-    feature_error, tiny_pick_dataset: Path, tmp_path: Path, capsys
+    tiny_pick_dataset: Path, tmp_path: Path, capsys
 ) -> None:
     from civil.trainer.checkpoint import save_checkpoint
     from civil.trainer.config import preset
@@ -163,7 +103,7 @@ def rollout_data(tiny_pick_dataset: Path, tmp_path_factory) -> Path:
 
 
 def test_feature_error_reports_the_rollouts_apart(
-    feature_error, rollout_data: Path, tmp_path: Path, capsys
+    rollout_data: Path, tmp_path: Path, capsys
 ) -> None:
     from civil.dataset.format import Dataset
     from civil.trainer.checkpoint import save_checkpoint

@@ -1,5 +1,5 @@
-"""bench/outcomes.py: where a light or stack policy went down, which object it chose, and
-whether it followed the toy block's colour instead of the light."""
+"""civil.analysis.outcomes: where a light or stack policy went down, which object it
+chose, and whether it followed the toy block's colour instead of the light."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from civil.analysis import outcomes
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_the_decisive_point_goes_to_the_nearer_object_within_reach(outcomes) -> None:
+def test_the_decisive_point_goes_to_the_nearer_object_within_reach() -> None:
     target, other = np.array([0.50, 0.15]), np.array([0.50, -0.15])
     assert outcomes.classify(None, target, other, 0.05) == "never"
     assert outcomes.classify(np.array([0.51, 0.13]), target, other, 0.05) == "target"
@@ -25,7 +27,7 @@ def test_the_decisive_point_goes_to_the_nearer_object_within_reach(outcomes) -> 
         assert other != sc.target and {other, sc.target} == set(sc.marked)
 
 
-def test_the_moment_is_the_first_release_or_the_lowest_press(outcomes) -> None:
+def test_the_moment_is_the_first_release_or_the_lowest_press() -> None:
     from civil.sim_robot.env import SimEnv
     from civil.sim_robot.tasks import BLOCK, sample_scenario
 
@@ -71,9 +73,7 @@ def _row(target: str, chose: str, torn: bool, success: bool = False) -> dict:
     }
 
 
-def test_follows_toy_counts_only_the_scenarios_where_the_toy_contradicts_the_light(
-    outcomes,
-) -> None:
+def test_follows_toy_counts_only_the_scenarios_where_the_toy_contradicts_the_light() -> None:
     g, b = "green button", "blue button"
     rows = [
         _row(g, g, torn=False, success=True),  # light and toy agree: says nothing
@@ -90,7 +90,7 @@ def test_follows_toy_counts_only_the_scenarios_where_the_toy_contradicts_the_lig
     assert sum(s[f"went_{k}"] for k in outcomes.OUTCOMES) == pytest.approx(1.0)
 
 
-def test_a_pick_model_is_refused_with_a_one_line_error(outcomes, capsys) -> None:
+def test_a_pick_model_is_refused_with_a_one_line_error(capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         outcomes.main([str(ROOT / "runtime" / "models" / "pick"), "--episodes", "1"])
     assert exc.value.code == 2

@@ -1,6 +1,6 @@
 """How well a checkpoint's encoders locate the marked objects, per kind of frame.
 
-    python bench/feature_error.py MODEL.pt DATA.hdf5 [--play N] [--json]
+    python -m civil.analysis.feature_error MODEL.pt DATA.hdf5 [--play N] [--json]
 
 For the training demonstrations, the validation demonstrations and the play episodes
 (objects placed from the test distribution, so mostly in regions the demonstrations never
@@ -13,7 +13,7 @@ camera frame): 1 is exact, 0 no better than the training mean.
 
 These are recorded frames. The frames of a model's own rollouts can differ from them: a
 pick model whose explicit error was 16-24 mm here was 150 mm off in closed loop. For the
-error in closed loop, run ``bench/distractor.py`` on the exported model (its
+error in closed loop, run ``civil.analysis.distractor`` on the exported model (its
 ``marker_error_mm_median``). Play episodes that a model drove (their ``driven_by``
 attribute; the tag research-r30's ``bench/onpolicy_play.py`` recorded them) are reported
 apart, as ``rollouts``; ``--play N`` loads N play episodes instead of the
@@ -82,7 +82,9 @@ def driven_play(path: Path, n: int) -> list[bool]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m civil.analysis.feature_error", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("checkpoint", type=Path)
     p.add_argument("data", type=Path)
     p.add_argument(

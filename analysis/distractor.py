@@ -1,8 +1,8 @@
 """Does a pick policy follow the distractor? Where exported models close the gripper on
 test scenarios, and how well their explicit features locate the block there.
 
-    python bench/distractor.py MODEL_DIR [MODEL_DIR ...] [--episodes 30] [--seed 500000]
-                               [--true-explicit] [--json]
+    python -m civil.analysis.distractor MODEL_DIR [MODEL_DIR ...] [--episodes 30] [--seed 500000]
+                                        [--true-explicit] [--json]
 
 On the test split the green block is no longer 10 cm beside the red one (+x in every
 training scene). A policy confused by the correlation closes near the green block, or
@@ -132,7 +132,9 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m civil.analysis.distractor", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("models", type=Path, nargs="+")
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--seed", type=int, default=500000, help="first test-scenario seed")

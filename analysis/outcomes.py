@@ -1,8 +1,8 @@
 """Why light and stack policies fail: the wrong choice, or the right choice done
 imprecisely? Per episode, where the hand went down and what it chose.
 
-    python bench/outcomes.py MODEL_DIR [MODEL_DIR ...] [--split test] [--episodes 20]
-                             [--seed 500000] [--json]
+    python -m civil.analysis.outcomes MODEL_DIR [MODEL_DIR ...] [--split test] [--episodes 20]
+                                      [--seed 500000] [--json]
 
 Both tasks are a choice between two marked objects read from the light: light presses the
 green button (light on) or the blue one (off), stack puts the held red block on the blue
@@ -195,7 +195,9 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m civil.analysis.outcomes", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("models", type=Path, nargs="+")
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--episodes", type=int, default=20)
