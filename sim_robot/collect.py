@@ -228,7 +228,7 @@ def run_episode(
     ``controller`` drives the robot in the expert's place: called with each observation,
     it returns the action u (7 joint velocities, the gripper command) that is executed and,
     with ``record_actions``, recorded. Frames are annotated alike whoever drives, so a
-    policy's own rollouts become play data with markers and masks (bench/onpolicy_play.py).
+    policy's own rollouts become play data with markers and masks.
     """
     obs = env.reset(scenario)
     relevant = annotator.relevant(env, scenario)
