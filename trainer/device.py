@@ -5,7 +5,9 @@ AMX (1.5-2.7x float32 there). On an AVX2-only CPU oneDNN emulates it at a ninth 
 float32's speed (docs/RESULTS.md), so the trainer detects it and never assumes.
 
 Under ``torchrun`` each rank joins the process group (NCCL on CUDA, each rank on its own
-GPU; gloo on CPUs) and trains a share of every epoch's batches in lockstep.
+GPU; gloo on CPUs) and trains a share of every epoch's batches in lockstep. On CUDA the
+whole dataset moves to the GPU once (``Frames.to``; a 40-demonstration pick dataset is
+about half a GiB of uint8 images), so no step copies from the host.
 """
 
 from __future__ import annotations
@@ -77,8 +79,11 @@ def init_distributed() -> bool:
     """Join the process group torchrun describes in the environment, if any."""
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return False
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    dist.init_process_group(backend=backend)
+    if torch.cuda.is_available():  # each rank on its own GPU before NCCL starts
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        dist.init_process_group(backend="nccl")
+    else:
+        dist.init_process_group(backend="gloo")
     return True
 
 
