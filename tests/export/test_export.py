@@ -70,12 +70,8 @@ def test_parity_within_tolerance(tmp_path: Path, method: str, encoder: str) -> N
 
 @pytest.mark.parametrize(
     "structure",
-    [
-        {"marker_tokens": True, "readout": "query"},
-        {"marker_select": True, "select_mixture": False},
-        {"marker_select": True, "select_mixture": True},
-    ],
-    ids=["marker tokens, query", "marker select", "marker select, mixture"],
+    [{"marker_select": False, "select_target_weight": 0.0}, {"marker_select": True}],
+    ids=["one explicit token", "marker select"],
 )
 def test_the_policy_structures_export_with_parity(tmp_path: Path, structure: dict) -> None:
     cfg = preset("fast", "civil", marker_dim=12, **structure)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -99,7 +98,7 @@ def test_null_space_pull_moves_the_elbow_not_the_hand() -> None:
 def test_cartesian_model_acts_out_the_twist_it_predicts() -> None:
     """The policy's target for an action is its twist; acting on that target gives joint
     velocities with the same twist (up to the null-space motion the twist does not see)."""
-    cfg = ModelConfig(action_space="cartesian")
+    cfg = ModelConfig()
     model = CivilModel(cfg, with_causal=False).eval()
     model.twist_std.fill_(0.2)
     model.action_std.fill_(0.5)
@@ -120,9 +119,8 @@ def test_cartesian_model_acts_out_the_twist_it_predicts() -> None:
     np.testing.assert_allclose(out[:, 7].numpy(), 1.0, atol=1e-6)
 
 
-@pytest.mark.parametrize("relative", [False, True])
-def test_relative_markers_are_the_block_seen_from_the_hand(relative: bool) -> None:
-    cfg = ModelConfig(relative_markers=relative)
+def test_relative_markers_are_the_block_seen_from_the_hand() -> None:
+    cfg = ModelConfig()
     model = CivilModel(cfg, with_causal=False)
     pose = torch.eye(4)
     pose[:3, :3] = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -133,9 +131,6 @@ def test_relative_markers_are_the_block_seen_from_the_hand(relative: bool) -> No
     explicit = torch.cat([block_in_camera, torch.zeros(3)]) / 0.1  # normalised, mean 0
     state = torch.cat([HOME, torch.tensor([0.04])])
     out = model.explicit_input(explicit[None], state[None])
-    if not relative:
-        assert out.shape == (1, 6)
-        return
     block = pose[:3, :3] @ block_in_camera + pose[:3, 3]
     want = (block - model.kinematics(HOME[None])[0]) / RELATIVE_SCALE_M
     assert out.shape == (1, 9)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, preset
+from civil.trainer.config import METHODS, MethodSwitches, ModelConfig, RetiredSettingError, preset
+from civil.trainer.images import masked
 from civil.trainer.kinematics import FrankaKinematics
+from civil.trainer.losses import explicit_loss
 from civil.trainer.model import CivilModel, Policy, ResNet18, SmallCNN
-from civil.trainer.train import explicit_loss, masked
 
 
 def _images(b: int, h: int, w: int, seed: int = 0) -> torch.Tensor:
@@ -43,10 +44,7 @@ def test_shapes_for_every_method_and_encoder(method: str, encoder: str) -> None:
 
 STRUCTURES = {
     "one explicit token": {},
-    "a token per marker, query": {"marker_dim": 12, "marker_tokens": True, "readout": "query"},
-    "query": {"marker_dim": 12, "readout": "query"},
     "one marker chosen by the implicit features": {"marker_dim": 12, "marker_select": True},
-    "one marker, mixture": {"marker_dim": 12, "marker_select": True, "select_mixture": True},
 }
 
 
@@ -68,7 +66,7 @@ def test_policy_is_block_causal_in_time(structure: str) -> None:
     changed[0][:, 0] += 1.0
     assert not torch.allclose(policy(*changed), out)
     # ...and the mask lets step 0's tokens see only step 0.
-    steps = torch.arange(t).repeat_interleave(policy.tokens)
+    steps = torch.arange(t).repeat_interleave(policy.TOKENS)
     allowed = torch.isfinite(policy.mask)
     assert torch.equal(allowed, steps[None, :] <= steps[:, None])
 
@@ -86,28 +84,13 @@ def _two_markers(cfg: ModelConfig) -> tuple[torch.Tensor, ...]:
     return state, explicit, static, ego, swapped
 
 
-def test_marker_tokens_share_one_embedding_and_differ_by_type() -> None:
-    """Swapping two markers' readings and their token types leaves the action as it was:
-    each marker is a token of its own, told apart only by its type."""
-    torch.manual_seed(0)
-    cfg = ModelConfig(marker_dim=12, marker_tokens=True, readout="query")
-    policy = Policy(cfg).eval()
-    assert policy.tokens == 6 and policy.embed_explicit.in_features == 6 + 3
-    state, explicit, static, ego, swapped = _two_markers(cfg)
-    out = policy(state, explicit, static, ego)
-    assert not torch.allclose(policy(state, swapped, static, ego), out, atol=1e-4)
-    with torch.no_grad():
-        policy.token_type[[1, 2]] = policy.token_type[[2, 1]].clone()
-    torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
-
-
 def test_marker_select_feeds_the_chosen_markers_row_alone() -> None:
     """The gate starts at the mean of the markers; once it chooses one, the other's
     reading no longer reaches the action."""
     torch.manual_seed(0)
     cfg = ModelConfig(marker_dim=12, marker_select=True)
     policy = Policy(cfg).eval()
-    assert policy.tokens == 4 and policy.embed_explicit.in_features == 6 + 3
+    assert policy.TOKENS == 4 and policy.embed_explicit.in_features == 6 + 3
     state, explicit, static, ego, swapped = _two_markers(cfg)
     out = policy(state, explicit, static, ego)
     torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
@@ -129,19 +112,19 @@ def test_select_mixture_feeds_the_row_of_the_largest_weight() -> None:
     """At run time the mixture's explicit token is the row of the gate's largest weight,
     however little larger; on a tie (the gate at start) the mean of the rows."""
     torch.manual_seed(0)
-    cfg = ModelConfig(marker_dim=12, marker_select=True, select_mixture=True)
+    cfg = ModelConfig(marker_dim=12, marker_select=True)
     policy = Policy(cfg).eval()
     state, explicit, static, ego, swapped = _two_markers(cfg)
     out = policy(state, explicit, static, ego)
     torch.testing.assert_close(policy(state, swapped, static, ego), out, atol=1e-5, rtol=1e-5)
     with torch.no_grad():  # 0.55 on the first marker: a blend would still mix in the other
         policy.select.weight.zero_()
-        policy.select.bias.copy_(torch.tensor([0.2, 0.0]) / policy.SELECT_GAIN)
+        policy.select.bias.copy_(torch.tensor([0.2, 0.0]) / cfg.select_gain)
     first = explicit.clone()
     first[..., 6:12], first[..., 15:18] = 0.0, 0.0
     chosen = policy(state, explicit, static, ego)
     torch.testing.assert_close(policy(state, first, static, ego), chosen, atol=1e-5, rtol=1e-5)
-    alone = policy.act(state, policy.marker_rows(explicit)[:, :, :1], static, ego)
+    alone = policy.act(state, policy.marker_rows(explicit)[:, :, 0], static, ego)
     torch.testing.assert_close(alone, chosen, atol=1e-5, rtol=1e-5)
 
 
@@ -150,14 +133,14 @@ def test_select_mixture_moves_the_gate_to_the_marker_that_predicts_the_action() 
     gate's gradient favours the marker whose row alone predicts the action better: the
     experts' errors, not how the action network uses a blend."""
     torch.manual_seed(0)
-    cfg = ModelConfig(marker_dim=12, marker_select=True, select_mixture=True, dropout=0.0)
+    cfg = ModelConfig(marker_dim=12, marker_select=True, dropout=0.0)
     model = CivilModel(cfg, with_causal=False).train()  # no dropout: one output per row
     t = cfg.window
     state = torch.randn(4, t, cfg.state_dim) * 0.1 + model.state_mean
     explicit = torch.randn(4, t, cfg.marker_dim)
     static, ego = torch.randn(4, t, cfg.static_implicit_dim), torch.randn(4, t, cfg.ego_dim)
-    outs, weights = model.policy_experts(state, explicit, static, ego)
-    assert outs.shape == (4, 2, cfg.policy_out_dim)
+    outs, weights = model.policy.each_marker(*model.policy_inputs(state, explicit), static, ego)
+    assert outs.shape == (4, 2, Policy.OUT)
     torch.testing.assert_close(weights, torch.full((4, 2), 0.5))  # the gate at start
     target = outs[:, 0].detach()  # what the first marker's row alone gives
     err = model.policy_error(state, explicit, static, ego, target)
@@ -175,45 +158,15 @@ def test_select_mixture_moves_the_gate_to_the_marker_that_predicts_the_action() 
     )
 
 
-def test_a_route_takes_each_windows_error_on_its_marker_alone() -> None:
-    """Routed by a label, a window's error is its labelled marker's expert's alone and
-    gives the gate no gradient; a window without a label (-1) keeps the gate's mix."""
-    torch.manual_seed(0)
-    cfg = ModelConfig(marker_dim=12, marker_select=True, select_mixture=True, dropout=0.0)
-    model = CivilModel(cfg, with_causal=False).train()
-    t = cfg.window
-    state = torch.randn(3, t, cfg.state_dim) * 0.1 + model.state_mean
-    explicit = torch.randn(3, t, cfg.marker_dim)
-    static, ego = torch.randn(3, t, cfg.static_implicit_dim), torch.randn(3, t, cfg.ego_dim)
-    target = torch.randn(3, cfg.policy_out_dim)
-    outs, weights = model.policy_experts(state, explicit, static, ego)
-    each = ((outs.detach() - target[:, None]) ** 2).mean(dim=-1)  # (3, 2)
-    route = torch.tensor([1, 0, -1])
-    err = model.policy_error(state, explicit, static, ego, target, route)
-    expected = torch.stack([each[0, 1], each[1, 0], (weights[2].detach() * each[2]).sum()])
-    torch.testing.assert_close(err, expected, atol=1e-5, rtol=1e-5)
-    err[:2].sum().backward()
-    assert not model.policy.select.bias.grad.any()  # the labelled windows leave the gate
-    model.zero_grad()
-    err = model.policy_error(state, explicit, static, ego, target, route)
-    err[2].backward()
-    assert model.policy.select.bias.grad.abs().sum() > 0
-
-
 def test_policy_structures_are_checked() -> None:
-    with pytest.raises(ValueError, match="readout must be one of"):
-        ModelConfig(readout="max")
     with pytest.raises(ValueError, match="6 numbers per marker"):
-        ModelConfig(marker_dim=8, relative_markers=False, marker_tokens=True)
+        ModelConfig(marker_dim=8)
     with pytest.raises(ValueError, match="6 numbers per marker"):
-        ModelConfig(marker_dim=8, relative_markers=False, marker_select=True)
-    with pytest.raises(ValueError, match="how marker_select learns"):
-        ModelConfig(marker_dim=12, select_mixture=True)
-    with pytest.raises(ValueError, match="two structures"):
-        ModelConfig(marker_dim=12, marker_tokens=True, marker_select=True)
+        ModelConfig(marker_dim=8, marker_select=True)
+    with pytest.raises(ValueError, match="select_gain must be a positive number"):
+        ModelConfig(marker_dim=12, marker_select=True, select_gain=0.0)
     old = ModelConfig().to_dict()
-    for key in ("marker_tokens", "readout", "marker_select", "select_mixture"):  # from before
-        del old[key]
+    del old["marker_select"]  # from before the gate
     assert ModelConfig.from_dict(old) == ModelConfig()
 
 
@@ -241,12 +194,10 @@ def test_grasp_point_is_the_simulated_frankas() -> None:
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-5)
 
 
-def test_state_token_sees_the_grasp_point_only_when_asked() -> None:
+def test_state_token_sees_the_grasp_point() -> None:
     x = torch.randn(2, 5, 8)
     with_grasp = CivilModel(ModelConfig(), with_causal=False)
-    without = CivilModel(ModelConfig(grasp_point=False), with_causal=False)
     assert with_grasp.normalise_state(x).shape == (2, 5, 11)
-    assert without.normalise_state(x).shape == (2, 5, 8)
     np.testing.assert_allclose(
         with_grasp.normalise_state(x)[..., 8:].numpy(),
         FrankaKinematics()(x[..., :7]).numpy(),
@@ -314,38 +265,37 @@ def _bulb_scenes(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, np.nda
 
 def test_the_pooled_features_move_with_a_small_objects_colour_from_initialisation() -> None:
     """Light's bulb moves the keypoints' positions by a fraction of a pixel: at
-    initialisation a keypoint-only encoder's output barely depends on it, so the policy's
-    gradient cannot find it (docs/RESULTS.md, eleventh round); the pooled features do."""
-    from civil.trainer.model import SmallCNN, preprocess
+    initialisation what sees the keypoints alone (the explicit head) barely depends on it,
+    so the policy's gradient could not find it (docs/RESULTS.md, eleventh round); the
+    implicit head, which also sees the pooled average, does."""
+    from civil.trainer.model import preprocess
 
     imgs, on = _bulb_scenes(64, np.random.default_rng(0))
     x = preprocess(imgs, (96, 96))
     for seed in range(3):
-        shift = {}
-        for pooled in (False, True):
-            torch.manual_seed(seed)
-            net = SmallCNN((32, 64, 64, 64), (2, 1, 2, 1), 32, 32, pooled).train()
-            with torch.no_grad():
-                f = net(x).numpy()
-            shift[pooled] = np.abs(f[on].mean(0) - f[~on].mean(0)).max()
-        assert shift[True] > 20 * shift[False], shift
+        torch.manual_seed(seed)
+        # 32 explicit features from the keypoints, 32 implicit ones from both
+        net = SmallCNN((32, 64, 64, 64), (2, 1, 2, 1), 32, 64, explicit_dim=32).train()
+        with torch.no_grad():
+            f = net(x).numpy()
+        moved = np.abs(f[on].mean(0) - f[~on].mean(0))
+        shift = {"keypoints": moved[:32].max(), "pooled": moved[32:].max()}
+        assert shift["pooled"] > 20 * shift["keypoints"], shift
 
 
-def test_models_saved_before_the_pooled_features_load_without_them() -> None:
+def test_models_saved_before_the_pooled_features_are_refused() -> None:
+    """The structure without the pooled features is gone (docs/decisions.md): a config
+    saved before the option existed trained without it, and is refused by name."""
     cfg = ModelConfig()
-    assert cfg.pooled and preset("fast", "civil").model.pooled
     old = cfg.to_dict()
-    del old["pooled"]
-    assert not ModelConfig.from_dict(old).pooled
+    del old["select_gain"]  # saved before the research switches were retired
+    assert ModelConfig.from_dict({**old, "pooled": True, "explicit_from_keypoints": True}) == cfg
+    with pytest.raises(RetiredSettingError, match=r"model\.pooled"):
+        ModelConfig.from_dict({**old, "explicit_from_keypoints": True})
     assert ModelConfig.from_dict(cfg.to_dict()) == cfg
-    small = dict(static_size=(64, 64), ego_size=(48, 48))
-    widths = {
-        pooled: CivilModel(ModelConfig(pooled=pooled, **small), with_causal=False)
-        .encoders.static.net.head[0]
-        .in_features
-        for pooled in (False, True)
-    }
-    assert widths == {False: 64, True: 128}
+    small = ModelConfig(static_size=(64, 64), ego_size=(48, 48))
+    head = CivilModel(small, with_causal=False).encoders.static.net.head[0]
+    assert head.in_features == 128  # 32 keypoints' (x, y) and the 64 pooled channels
 
 
 def test_the_explicit_features_see_the_keypoints_and_not_the_pooled_average() -> None:
@@ -353,7 +303,6 @@ def test_the_explicit_features_see_the_keypoints_and_not_the_pooled_average() ->
     pooled average) reaches only the implicit features (docs/RESULTS.md, fourteenth round)."""
     small = dict(static_size=(64, 64), ego_size=(48, 48))
     cfg = ModelConfig(**small)
-    assert cfg.explicit_from_keypoints and preset("fast", "civil").model.explicit_from_keypoints
     torch.manual_seed(0)
     enc = CivilModel(cfg, with_causal=False).encoders.eval()
     static = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (4, 64, 64, 3), np.uint8))
@@ -367,13 +316,15 @@ def test_the_explicit_features_see_the_keypoints_and_not_the_pooled_average() ->
     assert torch.equal(explicit, explicit2)
     assert (implicit - implicit2).abs().max() > 1e-3
     old = cfg.to_dict()
-    del old["explicit_from_keypoints"]  # saved before the split head: one head for both
-    before = ModelConfig.from_dict(old)
-    assert not before.explicit_from_keypoints
-    net = CivilModel(before, with_causal=False).encoders.static.net
-    assert net.explicit_head is None and net.head[-1].out_features == cfg.marker_dim + 32
+    del old["select_gain"]
+    old["pooled"] = True
+    # saved before the split head: one head for both, a structure this version lacks
+    with pytest.raises(RetiredSettingError, match=r"model\.explicit_from_keypoints"):
+        ModelConfig.from_dict(old)
+    net = CivilModel(cfg, with_causal=False).encoders.static.net
+    assert net.explicit_head is not None and net.head[-1].out_features == 32
     with pytest.raises(ValueError, match="explicit_dim"):
-        SmallCNN((32,), (2,), 8, 6, pooled=True, explicit_dim=6)
+        SmallCNN((32,), (2,), 8, 6, explicit_dim=6)
 
 
 def _square_images(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:

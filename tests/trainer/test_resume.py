@@ -37,22 +37,36 @@ def _same_history(a: dict, b: dict) -> None:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.parametrize(
+    ("epochs", "encoder_epochs", "phase2", "stop"),
+    [(2, 0, 2, 0), (3, 1, 0, 1)],
+    ids=["end to end, both phases", "stopped in the policy's epochs on cached features"],
+)
 def test_a_resumed_training_takes_the_steps_of_an_uninterrupted_one(
-    tiny_pick_dataset: Path, tmp_path: Path
+    tiny_pick_dataset: Path,
+    tmp_path: Path,
+    epochs: int,
+    encoder_epochs: int,
+    phase2: int,
+    stop: int,
 ) -> None:
-    cfg = replace(tiny("civil", epochs=2, phase2=2), bf16=False, demos=4, play=1)
+    cfg = tiny("civil", epochs=epochs, phase2=phase2, encoder_epochs=encoder_epochs)
+    cfg = replace(cfg, bf16=False, demos=4, play=1)
     whole = train(tiny_pick_dataset, cfg)
     state = tmp_path / "model.pt.state"
-    with pytest.raises(_Stop):  # stopped after phase 1's first epoch
-        train(tiny_pick_dataset, cfg, progress=_stop_after(1, 0), state=state)
+    with pytest.raises(_Stop):  # stopped after phase 1's epoch ``stop``
+        train(tiny_pick_dataset, cfg, progress=_stop_after(1, stop), state=state)
     s = load_state(state)
-    assert (s.phase, s.epoch, s.history["epoch"]) == (1, 0, [0])
-    with pytest.raises(_Stop):  # went on, and stopped again after phase 2's first epoch
-        train(tiny_pick_dataset, cfg, progress=_stop_after(2, 0), state=state)
-    assert (load_state(state).phase, load_state(state).epoch) == (2, 0)
+    assert (s.phase, s.epoch, s.history["epoch"]) == (1, stop, list(range(stop + 1)))
+    if phase2:
+        with pytest.raises(_Stop):  # went on, and stopped again after phase 2's first epoch
+            train(tiny_pick_dataset, cfg, progress=_stop_after(2, 0), state=state)
+        assert (load_state(state).phase, load_state(state).epoch) == (2, 0)
     resumed = train(tiny_pick_dataset, cfg, state=state)
     _same_history(resumed.history, whole.history)
-    assert resumed.history["phase"] == [1, 1, 2, 2]
+    assert resumed.history["phase"] == [1] * epochs + [2] * phase2
+    if encoder_epochs:  # the kept epoch is one of the policy's, after the stop
+        assert np.isnan(resumed.history["val_select"][:encoder_epochs]).all()
     a, b = whole.model.state_dict(), resumed.model.state_dict()
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -91,7 +105,8 @@ def test_civil_train_resume_goes_on_and_without_it_refuses_the_state(
 ) -> None:
     out = tmp_path / "bc.pt"
     args = [str(tiny_pick_dataset), "--method", "bc", "--out", str(out), "--epochs", "2"]
-    args += ["--demos", "4", "--no-precise-norm", "--phase1-play-frames", "0", "--no-progress"]
+    args += ["--demos", "4", "--set", "train.precise_norm=false"]
+    args += ["--set", "train.phase1_play_frames=0", "--no-progress"]
     saves = []
     real_save = train_module.save_state
 
