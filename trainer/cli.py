@@ -139,7 +139,7 @@ def phase2_recipe(args: argparse.Namespace, trained: TrainConfig) -> TrainConfig
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from civil.trainer.checkpoint import CheckpointError  # noqa: PLC0415
     from civil.trainer.train import TrainingError  # noqa: PLC0415
 

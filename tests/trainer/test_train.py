@@ -220,12 +220,6 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
     assert ck.meta["play_episodes"] == 2  # the file holds 2
 
 
-@pytest.mark.xfail(
-    reason="trainer bug: civil-train logs at INFO (cli.py main's logging.basicConfig), and "
-    "train.py logs 'training on ...' before reading the dataset, so a missing dataset "
-    "prints two lines on stderr, not one",
-    strict=True,
-)
 def test_civil_train_refuses_a_missing_dataset_in_one_line(tmp_path: Path) -> None:
     out = tmp_path / "m" / "model.pt"
     bad = subprocess.run(
