@@ -335,10 +335,11 @@ class TrainConfig:
 
 
 def _fast(method: str) -> TrainConfig:
-    """A small CNN at 96x96 (static) and 64x64 (ego), for a CPU: the encoders train end to
-    end for 15 epochs, the policy 85 more on their cached features, phase 2 10 epochs. The
-    methods that train markers get the gate, taught the marker each demonstration reached;
-    every method weighs each demonstration's first window 10 (docs/decisions.md)."""
+    """A small CNN at 96x96 (static) and 64x64 (ego), for a CPU: 100 phase-1 epochs end to
+    end and 20 of phase 2. The methods that train markers get the gate, taught the marker
+    each demonstration reached; every method weighs each demonstration's first window 10.
+    The policy's epochs on cached features (``encoder_epochs`` 15) lost on pick and are not
+    in the recipe (docs/decisions.md)."""
     markers = MethodSwitches.of(method).marker_loss
     return TrainConfig(
         method=method,
@@ -346,8 +347,6 @@ def _fast(method: str) -> TrainConfig:
         model=ModelConfig(marker_select=markers),
         select_target_weight=1.0 if markers else 0.0,
         first_window_weight=10.0,
-        encoder_epochs=15,  # then 85 epochs of the policy on cached features
-        phase2_epochs=10,
     )
 
 

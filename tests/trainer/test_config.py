@@ -48,8 +48,8 @@ OLD_TRAIN = {
 def test_the_fast_preset_is_its_recipe() -> None:
     for method in ("civil", "explicit", "bc", "implicit"):
         cfg = preset("fast", method)
-        assert (cfg.epochs, cfg.encoder_epochs, cfg.phase2_epochs) == (100, 15, 10)
-        assert cfg.policy_epochs == 85 and cfg.first_window_weight == 10.0
+        assert (cfg.epochs, cfg.encoder_epochs, cfg.phase2_epochs) == (100, 0, 20)
+        assert cfg.policy_epochs == 0 and cfg.first_window_weight == 10.0
         markers = method in ("civil", "explicit")
         assert cfg.model.marker_select == markers
         assert cfg.select_target_weight == (1.0 if markers else 0.0)
@@ -116,11 +116,11 @@ def test_with_settings_refuses_what_it_cannot_read_naming_the_setting() -> None:
 
 
 def test_with_settings_validates_the_config_as_a_whole() -> None:
-    base = preset("fast", "civil")  # 15 of 100 epochs end to end, the gate taught
+    base = with_settings(preset("fast", "civil"), ["train.encoder_epochs=15"])  # the gate taught
     with pytest.raises(ValueError, match=r"TrainConfig\.encoder_epochs \(200\) must be at most"):
         with_settings(base, ["train.encoder_epochs=200"])
     with pytest.raises(ValueError, match=r"encoder_epochs \(15\) must be at most epochs \(10\)"):
-        with_settings(base, ["train.epochs=10"])  # the recipe's 15 encoder epochs stay
+        with_settings(base, ["train.epochs=10"])  # the 15 encoder epochs stay
     short = with_settings(base, ["train.epochs=10", "train.encoder_epochs=5"])  # together: fine
     assert (short.epochs, short.encoder_epochs, short.policy_epochs) == (10, 5, 5)
     # Across the sections: the gate's teacher (train) needs the gate (model).
@@ -267,10 +267,11 @@ def test_the_command_line_reaches_the_config_through_set() -> None:
     plain = recipe(_args("--method", "bc"))
     assert plain == preset("fast", "bc") and plain.preset == "fast"
     assert recipe(_args("--device", "cuda")).device == "cuda"
-    # --epochs scales the recipe's encoder and phase-2 epochs with it
+    # --epochs scales the recipe's phase-2 epochs with it (and its encoder epochs, where
+    # it has some: the fast recipe trains every epoch end to end)
     scaled = recipe(_args("--epochs", "20"))
-    assert (scaled.epochs, scaled.encoder_epochs, scaled.phase2_epochs) == (20, 3, 2)
-    assert recipe(_args("--epochs", "1")).encoder_epochs == 1
+    assert (scaled.epochs, scaled.encoder_epochs, scaled.phase2_epochs) == (20, 0, 4)
+    assert recipe(_args("--epochs", "1")).phase2_epochs == 1
     for retired in (["--no-bf16"], ["--batch", "4"], ["--chunk", "2"], ["--pooled"]):
         with pytest.raises(SystemExit):
             _args(*retired)

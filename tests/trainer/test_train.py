@@ -252,9 +252,11 @@ def test_ddp_with_two_gloo_processes(tiny_pick_dataset: Path, tmp_path: Path) ->
             "--out",
             str(out),
             "--epochs",
-            "2",  # one epoch end to end, one of the policy on cached features
+            "2",
             "--phase2-epochs",
             "1",
+            "--set",  # one epoch end to end, one of the policy on cached features
+            "train.encoder_epochs=1",
             "--set",  # a pass over the frames before each validation: its own tests
             "train.precise_norm=false",
             "--set",
