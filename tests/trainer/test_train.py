@@ -955,6 +955,7 @@ def test_civil_train_on_the_cpu_records_where_it_trained(
     argv += ["--epochs", "2", "--demos", "3", "--threads", "1", "--no-progress"]
     small = ["model.static_size=48,48", "model.ego_size=32,32", "train.precise_norm=false"]
     small += ["train.phase1_play_frames=0", "train.bf16=true", "train.feature_shifts=2"]
+    small += ["train.encoder_epochs=1"]  # the device path of both kinds of epoch
     assert main([*argv, *(a for s in small for a in ("--set", s))]) == 0
     ck = load_checkpoint(out)
     assert ck.config.device == "cpu" and ck.config.preset == "custom"
