@@ -13,10 +13,10 @@ computes it natively. Medians over the timed steps after a warm-up step, side by
 
 End to end: the wall time of ``civil-train DATA --preset fast`` per method, as a user runs
 it (a subprocess), with each phase's time from the checkpoint's history: phase 1's
-end-to-end epochs, its policy epochs, and phase 2. Beside it, the recipe as it stood before
-the policy's epochs on cached features (every phase-1 epoch end to end, 100 of them, and
-20 phase-2 epochs): trained for ``--baseline-epochs`` phase-1 epochs and one phase-2 epoch,
-its median epoch times extrapolated to the whole schedule (marked as such).
+end-to-end epochs, its policy epochs on cached features (where the recipe has them), and
+phase 2. Beside it, a quick estimate of the schedule of every epoch end to end (100 + 20):
+``--baseline-epochs`` phase-1 epochs and one phase-2 epoch, their median times
+extrapolated (marked as such). ``--baseline-only`` skips the whole runs.
 """
 
 from __future__ import annotations
@@ -153,8 +153,11 @@ def _phase_times(history: dict[str, list[float]], cfg: TrainConfig) -> dict[str,
     return out
 
 
-def end_to_end(data: Path, method: str, demos: int, threads: int) -> dict[str, float]:
-    """One ``civil-train`` run (a subprocess); wall time and phase times, seconds."""
+def _civil_train(
+    data: Path, method: str, demos: int, threads: int, settings: dict[str, int]
+) -> tuple[float, dict[str, list[float]], TrainConfig]:
+    """One ``civil-train --preset fast`` run as a user runs it (a subprocess), with
+    ``settings`` (``--set train.K=V``); its wall time (s), history and config."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"{method}.pt"
         argv = [
@@ -162,28 +165,26 @@ def end_to_end(data: Path, method: str, demos: int, threads: int) -> dict[str, f
             "--preset", "fast", "--demos", str(demos), "--threads", str(threads),
             "--out", str(out), "--no-progress",
         ]  # fmt: skip
+        for k, v in settings.items():
+            argv += ["--set", f"train.{k}={v}"]
         t0 = time.perf_counter()
         subprocess.run(argv, check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
         wall = time.perf_counter() - t0
         ck = load_checkpoint(out)
-        return {"wall_s": wall, **_phase_times(ck.history, ck.config)}
+        return wall, ck.history, ck.config
+
+
+def end_to_end(data: Path, method: str, demos: int, threads: int) -> dict[str, float]:
+    """One ``civil-train`` run of the recipe; wall time and phase times, seconds."""
+    wall, history, cfg = _civil_train(data, method, demos, threads, {})
+    return {"wall_s": wall, **_phase_times(history, cfg)}
 
 
 def baseline(data: Path, method: str, demos: int, threads: int, epochs: int) -> dict[str, float]:
     """The recipe before cached features, extrapolated from ``epochs`` phase-1 epochs and
     one phase-2 epoch to 100 + 20."""
     short = {"encoder_epochs": 0, "epochs": epochs, "phase2_epochs": 1}
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / f"{method}.pt"
-        argv = [
-            sys.executable, "-m", "civil.trainer", str(data), "--method", method,
-            "--preset", "fast", "--demos", str(demos), "--threads", str(threads),
-            "--out", str(out), "--no-progress",
-        ]  # fmt: skip
-        for k, v in short.items():
-            argv += ["--set", f"train.{k}={v}"]
-        subprocess.run(argv, check=True)
-        h = load_checkpoint(out).history
+    _, h, _ = _civil_train(data, method, demos, threads, short)
     ends = [0.0, *h["seconds"]]
     per = {1: [], 2: []}
     for i, phase in enumerate(h["phase"]):
@@ -204,6 +205,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--methods", nargs="+", default=["civil", "bc"])
     p.add_argument("--baseline-epochs", type=int, default=2, help="0: no baseline rows")
+    p.add_argument("--baseline-only", action="store_true", help="only the extrapolated rows")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -227,9 +229,12 @@ def main() -> None:
     else:
         rows = {}
         for method in args.methods:
-            rows[f"{method} fast"] = end_to_end(args.end_to_end, method, args.demos, args.threads)
+            if not args.baseline_only:
+                rows[f"{method} fast"] = end_to_end(
+                    args.end_to_end, method, args.demos, args.threads
+                )
             if args.baseline_epochs:
-                rows[f"{method} before (extrapolated)"] = baseline(
+                rows[f"{method} end to end (extrapolated)"] = baseline(
                     args.end_to_end, method, args.demos, args.threads, args.baseline_epochs
                 )
         print(f"{'training (s)':<28}{'wall':>9}{'p1 e2e':>9}{'p1 policy':>11}{'phase 2':>9}")
