@@ -124,7 +124,7 @@ def phase1(model: CivilModel, run: Run) -> None:
 
 def _freeze(
     model: CivilModel, run: Run, trained_on: np.ndarray
-) -> tuple[FeatureCache, FeatureCache]:
+) -> tuple[FeatureCache, FeatureCache | None]:
     """Freeze f_psi after its end-to-end epochs: its BatchNorm statistics over the frames
     it trained on, then the cached features of the training and validation frames."""
     cfg, masked = run.config, run.config.switches.masked_phase1
@@ -247,7 +247,7 @@ def phase2(model: CivilModel, run: Run) -> None:
         run.precise_norm(model.causal, pool, False)
         val = run.encode_val(model.causal, False)
         val_causal = float(sums[0] + sums[1])  # no validation episodes: the training loss
-        if len(val_idx):
+        if val is not None and val_targets is not None:
             with torch.no_grad():
                 markers = run.frames.markers[torch.from_numpy(val_idx).to(run.device.torch)]
                 parts = losses.losses(val.take(val_idx), val_targets.take(val_idx), markers)

@@ -134,8 +134,11 @@ class Run:
             ),
         )
 
-    def encode_val(self, encoders: Encoders, use_mask: bool) -> FeatureCache:
-        """``encoders``' features of the validation episodes' frames, unshifted."""
+    def encode_val(self, encoders: Encoders, use_mask: bool) -> FeatureCache | None:
+        """``encoders``' features of the validation episodes' frames, unshifted (None
+        without validation episodes)."""
+        if not self.val_eps:
+            return None
         return encode(encoders, self.frames, self.frames_of(self.val_eps), use_mask, self.device)
 
     def validation(

@@ -965,3 +965,17 @@ def test_civil_train_on_the_cpu_records_where_it_trained(
     assert ck.meta["trained_on"].endswith("bfloat16 autocast" if native_bf16() else "float32")
     assert ck.history["phase"] == [1, 1] and np.isnan(ck.history["val_select"][0])
     assert f"on {ck.meta['trained_on']}" in capsys.readouterr().out
+
+
+def test_without_validation_episodes_each_phase_keeps_by_its_training_loss(
+    tiny_pick_dataset: Path,
+) -> None:
+    """With no validation episodes (val_fraction 0) both kinds of phase-1 epoch and phase 2
+    train, and the epoch kept is chosen by the training loss that stands in."""
+    cfg = replace(tiny("civil", epochs=2, phase2=1, encoder_epochs=1), val_fraction=0.0)
+    result = train(tiny_pick_dataset, replace(cfg, bf16=False, demos=3, play=1))
+    h = result.history
+    assert result.val_episodes == [] and h["phase"] == [1, 1, 2]
+    assert np.isnan(h["val_select"][0])  # the end-to-end epoch before the policy's
+    assert h["val_select"][1] == h["train_policy"][1]  # the training loss stands in
+    assert h["val_select"][2] == h["train_causal"][2]
