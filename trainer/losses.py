@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from civil.trainer.data import Batch, Frames, episode_frames
+from civil.trainer.data import Batch, Frames, episode_frames, first_frames
 from civil.trainer.model import CivilModel, Encoders
 
 Features = tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # explicit, implicit, ego
@@ -108,9 +108,7 @@ class Phase1(nn.Module):
         self.marker_loss = marker_loss
         self.detach_explicit = detach_explicit
         self.first_weight = first_weight
-        self.is_first = torch.zeros(len(frames.state), dtype=torch.bool)
-        self.is_first[[start for start, _ in frames.episodes]] = True
-        self.is_first = self.is_first.to(frames.state.device)
+        self.is_first = torch.from_numpy(first_frames(frames)).to(frames.state.device)
         self.reached = reached
         self.gate_weight = gate_weight if reached is not None else 0.0  # no gate, no label
         with torch.no_grad():  # per frame: the grasp point, and the target of its window

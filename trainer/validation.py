@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from civil.trainer.data import Frames, make_batch, windows
+from civil.trainer.data import Frames, first_frames, make_batch, windows
 from civil.trainer.device import Device
 from civil.trainer.features import ENCODE_BATCH, FeatureCache
 from civil.trainer.images import frame_images
@@ -52,7 +52,7 @@ def validate(
         return Validation(nan, nan, nan)
     model.eval()
     rows = windows(frames, episodes, model.cfg.history)
-    starts = {start for start, _ in frames.episodes}
+    is_first_frame = torch.from_numpy(first_frames(frames))
     per_window, first = [], []
     hits, labelled = 0, 0
     gated = reached is not None and model.policy.select is not None
@@ -65,7 +65,7 @@ def validate(
         last = torch.from_numpy(batch.targets).to(device)
         target = model.policy_target(frames.state[last], frames.actions[last])
         per_window.append(model.policy_error(state, ex[w], im[w], eg[w], target))
-        first.append(torch.tensor([int(t) in starts for t in batch.targets], device=device))
+        first.append(is_first_frame[torch.from_numpy(batch.targets)].to(device))
         if gated:
             assert reached is not None
             end, label = w[:, -1], reached[last]
