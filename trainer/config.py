@@ -21,6 +21,7 @@ METHODS = ("civil", "bc", "explicit", "implicit")
 ENCODERS = ("small_cnn", "resnet18")
 PRESETS = ("fast", "paper")
 DEVICES = ("auto", "cpu", "cuda")
+LR_SCHEDULES = ("halving", "cosine")
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -245,7 +246,10 @@ class TrainConfig:
     # so a batch shows batch_windows / chunk demonstrations.
     chunk: int = 4
     lr: float = 1e-3
-    lr_halving_epochs: int = 20  # halve the learning rate every this many epochs (0: never)
+    # "halving": halve the learning rate every ``lr_halving_epochs`` epochs (0: never);
+    # "cosine": from ``lr`` down to zero over each phase's epochs, on a cosine.
+    lr_schedule: str = "halving"
+    lr_halving_epochs: int = 20
     weight_decay: float = 1e-4
     val_fraction: float = 0.1
     seed: int = 0
@@ -279,6 +283,10 @@ class TrainConfig:
         MethodSwitches.of(self.method)
         if self.preset not in (*PRESETS, "custom"):
             raise ValueError(f"TrainConfig.preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
         if self.device not in DEVICES:
             raise ValueError(f"TrainConfig.device must be one of {DEVICES}, got {self.device!r}")
         _positive(self, "batch_windows", "chunk", "lr", "epochs", "feature_shifts")
@@ -330,6 +338,7 @@ class TrainConfig:
             )
         d.setdefault("encoder_epochs", 0)  # saved before the policy's cached-feature epochs
         d.setdefault("feature_shifts", 4)
+        d.setdefault("lr_schedule", "halving")  # saved before the cosine schedule
         d.setdefault("device", "cpu")
         return cls(**d)
 

@@ -32,11 +32,14 @@ NAN = float("nan")
 
 
 def _optimiser(
-    params: list[nn.Parameter], run: Run
+    params: list[nn.Parameter], run: Run, epochs: int
 ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler]:
+    """AdamW and the learning-rate schedule of a phase of ``epochs`` epochs."""
     cfg = run.config
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    if cfg.lr_halving_epochs:
+    if cfg.lr_schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, epochs))
+    elif cfg.lr_halving_epochs:
         sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_halving_epochs, gamma=0.5)
     else:
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _e: 1.0)
@@ -75,7 +78,7 @@ def phase1(model: CivilModel, run: Run) -> None:
         cfg.select_target_weight,
     )
     params = list(model.encoders.parameters()) + list(model.policy.parameters())
-    opt, sched = _optimiser(params, run)
+    opt, sched = _optimiser(params, run, cfg.epochs)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
     play = marked_play_frames(run.frames) if sw.marker_loss else np.zeros(0, np.int64)
     n_play = min(cfg.phase1_play_frames, len(play))
@@ -225,7 +228,7 @@ def phase2(model: CivilModel, run: Run) -> None:
     losses = Phase2(model, cfg.switches.marker_loss)
     step = wrap(losses, run.device)
     params = list(model.causal.parameters())
-    opt, sched = _optimiser(params, run)
+    opt, sched = _optimiser(params, run, cfg.phase2_epochs)
     best = (float("inf"), copy.deepcopy(model.state_dict()))
     start, best = run.resume(2, model, opt, sched, best)
     for epoch in range(start, cfg.phase2_epochs):

@@ -4,11 +4,13 @@ settings of older configs, and the command line that reaches them."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -332,3 +334,26 @@ def test_civil_train_help_fits_a_screen() -> None:
     lines = r.stdout.splitlines()
     assert 10 < len(lines) <= 60, r.stdout
     assert "--set" in r.stdout and "--device" in r.stdout
+
+
+@pytest.mark.parametrize(
+    ("schedule", "expected"),
+    [
+        ("halving", [1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]),
+        ("cosine", [1e-3 * (1 + math.cos(math.pi * e / 6)) / 2 for e in range(6)]),
+    ],
+)
+def test_each_learning_rate_schedule_over_a_phase(schedule: str, expected: list[float]) -> None:
+    from civil.trainer.phases import _optimiser
+
+    cfg = preset("fast", "civil", lr_schedule=schedule, lr_halving_epochs=2)
+    params = [torch.nn.Parameter(torch.zeros(3))]
+    opt, sched = _optimiser(params, SimpleNamespace(config=cfg), 6)
+    seen = []
+    for _epoch in range(6):
+        seen.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert seen == pytest.approx(expected, rel=1e-9)
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        preset("fast", "civil", lr_schedule="linear")
