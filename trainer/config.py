@@ -257,7 +257,9 @@ class TrainConfig:
     # AVX-512 or AMX); the trainer turns it off elsewhere and the checkpoint records which.
     bf16: bool = True
     device: str = "auto"  # auto: CUDA where there is one
-    shift_px: int = 2  # random-shift augmentation of the camera images, px (phase 1 and 2)
+    # Random-shift augmentation of the camera images (phase 1 and 2), in pixels of the
+    # encoders' input (images are resized to it once, when the training loads them).
+    shift_px: int = 1
     threads: int = 0  # torch threads (0: leave torch's default)
     # The policy reads phi_explicit without shaping it: L_policy's gradient stops at the
     # explicit features, which only L_explicit trains (False: the paper's joint gradient).

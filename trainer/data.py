@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from civil.dataset.format import Dataset, DatasetError, DatasetMeta, expected_shapes
 from civil.trainer.kinematics import FrankaKinematics
@@ -42,6 +43,37 @@ class Frames:
         """The frames with every tensor on ``device`` (the whole dataset, moved once)."""
         moved = {k: getattr(self, k).to(device) for k in self.TENSORS}
         return replace(self, **moved)
+
+    def at_sizes(self, static_hw: tuple[int, int], ego_hw: tuple[int, int]) -> Frames:
+        """The frames with each camera's images and masks at the size its encoder works at,
+        resized once the way the encoders resize (bilinear, ``model.preprocess``), so
+        that a training step does not resize every image it shows again; an image already
+        at its size is kept as it is."""
+        return replace(
+            self,
+            static=_resized(self.static, static_hw),
+            ego=_resized(self.ego, ego_hw),
+            static_mask=_resized(self.static_mask[..., None], static_hw)[..., 0],
+            ego_mask=_resized(self.ego_mask[..., None], ego_hw)[..., 0],
+        )
+
+
+RESIZE_BATCH = 256  # images resized at once (a float copy of each)
+
+
+def _resized(images: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """uint8 (F, H, W, C) at (h, w): bilinear as the encoders resize, rounded back to uint8
+    (a mask, 0 or 1, is 1 where more than half of it was)."""
+    if tuple(images.shape[1:3]) == tuple(hw):
+        return images
+    out = torch.empty((images.shape[0], *hw, images.shape[-1]), dtype=torch.uint8)
+    for start in range(0, images.shape[0], RESIZE_BATCH):
+        x = images[start : start + RESIZE_BATCH].permute(0, 3, 1, 2).float()
+        y = F.interpolate(x, size=tuple(hw), mode="bilinear", align_corners=False)
+        out[start : start + RESIZE_BATCH] = (
+            y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1)
+        )
+    return out
 
 
 def load_frames(path: Path, demos: int = 0, play: int = -1) -> Frames:

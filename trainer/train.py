@@ -248,6 +248,7 @@ def _train(
     config = replace(config, device=device.kind, bf16=device.bf16)  # the checkpoint says which
     log.info("training on %s", device.describe())
     frames = load_frames(data_path, config.demos, config.play)
+    frames = frames.at_sizes(config.model.static_size, config.model.ego_size)
     meta = frames.meta
     if config.model.marker_dim != meta.marker_dim:
         config = replace(config, model=replace(config.model, marker_dim=meta.marker_dim))

@@ -109,6 +109,31 @@ def test_a_subset_of_demos_and_play_is_the_first_episodes(tiny_pick_dataset: Pat
     assert len(load_frames(tiny_pick_dataset, demos=2, play=5).play) == 2  # all there are
 
 
+def test_frames_resized_once_are_what_the_encoders_would_see(tiny_pick_dataset: Path) -> None:
+    from civil.trainer.images import frame_images
+    from civil.trainer.model import preprocess
+
+    frames = load_frames(tiny_pick_dataset)
+    small = frames.at_sizes((48, 40), (32, 36))
+    assert small.static.shape[1:] == (48, 40, 3) and small.ego.shape[1:] == (32, 36, 3)
+    assert small.static_mask.shape[1:] == (48, 40) and set(small.ego_mask.unique().tolist()) <= {
+        0,
+        1,
+    }
+    idx = np.arange(0, len(frames.state), 7)
+    for use_mask in (False, True):
+        for native, resized, hw in zip(
+            frame_images(frames, idx, use_mask), frame_images(small, idx, use_mask),
+            ((48, 40), (32, 36)), strict=True,
+        ):  # fmt: skip
+            diff = (preprocess(native, hw) - preprocess(resized, hw)).abs()
+            if not use_mask:  # rounding to uint8: half a grey level
+                assert diff.max() <= 1.01 / 255
+            else:  # the masks' edges move by up to a pixel
+                assert diff.mean() < 0.02
+    assert frames.at_sizes(tuple(frames.static.shape[1:3]), (32, 36)).static is frames.static
+
+
 @pytest.mark.parametrize("method", ["civil", "bc"])
 def test_short_training_lowers_the_losses(tiny_pick_dataset: Path, method: str) -> None:
     play = preset("fast", method).phase1_play_frames
