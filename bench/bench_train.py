@@ -43,7 +43,6 @@ from civil.trainer.features import encode
 from civil.trainer.losses import Phase1, Phase2
 from civil.trainer.model import CivilModel
 
-STATIC_HW, EGO_HW = (200, 200), (84, 84)  # the simulator's cameras
 BASELINE = {"encoder_epochs": 0, "epochs": 100, "phase2_epochs": 20}  # before cached features
 
 
@@ -56,13 +55,17 @@ def synthetic_rows(history: int, windows: int, chunk: int) -> np.ndarray:
     return np.concatenate(rows)
 
 
-def synthetic_frames(n: int, marker_dim: int) -> Frames:
+def synthetic_frames(
+    n: int, marker_dim: int, static_hw: tuple[int, int], ego_hw: tuple[int, int]
+) -> Frames:
+    """Random frames with images at the given sizes (the trainer resizes the cameras'
+    images to the encoders' sizes once, when it loads them)."""
     g = torch.Generator().manual_seed(0)
     return Frames(
-        static=torch.randint(0, 255, (n, *STATIC_HW, 3), dtype=torch.uint8, generator=g),
-        ego=torch.randint(0, 255, (n, *EGO_HW, 3), dtype=torch.uint8, generator=g),
-        static_mask=torch.ones(n, *STATIC_HW, dtype=torch.uint8),
-        ego_mask=torch.ones(n, *EGO_HW, dtype=torch.uint8),
+        static=torch.randint(0, 255, (n, *static_hw, 3), dtype=torch.uint8, generator=g),
+        ego=torch.randint(0, 255, (n, *ego_hw, 3), dtype=torch.uint8, generator=g),
+        static_mask=torch.ones(n, *static_hw, dtype=torch.uint8),
+        ego_mask=torch.ones(n, *ego_hw, dtype=torch.uint8),
         state=torch.randn(n, 8, generator=g) * 0.1,
         markers=torch.randn(n, marker_dim, generator=g),
         actions=torch.randn(n, 8, generator=g) * 0.1,
@@ -92,7 +95,10 @@ def step_times(cfg: TrainConfig, steps: int) -> dict[str, float]:
     rows = synthetic_rows(cfg.model.history, cfg.batch_windows, cfg.chunk)
     batch = make_batch(rows)
     n_frames = len(batch.frames) + cfg.phase1_play_frames
-    frames = synthetic_frames(int(rows.max()) + 100 + n_frames, cfg.model.marker_dim)
+    frames = synthetic_frames(
+        int(rows.max()) + 100 + n_frames, cfg.model.marker_dim, cfg.model.static_size,
+        cfg.model.ego_size,
+    )  # fmt: skip
     losses = Phase1(model, frames, True, cfg.detach_explicit, cfg.first_window_weight, None, 0.0)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr)
     extra = np.arange(len(frames.state) - cfg.phase1_play_frames, len(frames.state))
