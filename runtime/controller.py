@@ -23,7 +23,7 @@ import numpy as np
 import zenoh
 
 from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits
-from civil.runtime.protocol import JointState, JointVelocityCommand, Keys
+from civil.runtime.protocol import MAX_TTL_S, JointState, JointVelocityCommand, Keys
 from civil.runtime.smoothing import VelocityTracker
 from civil.runtime.transport import Latest
 
@@ -43,9 +43,10 @@ class ControllerConfig:
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise ValueError(f"ControllerConfig.rate_hz must be positive, got {self.rate_hz}")
-        if not self.ttl_s > 1.0 / self.rate_hz:
+        if not 1.0 / self.rate_hz < self.ttl_s <= MAX_TTL_S:
             raise ValueError(
-                f"ControllerConfig.ttl_s must exceed one command period, got {self.ttl_s}"
+                f"ControllerConfig.ttl_s must exceed one command period and be at most "
+                f"{MAX_TTL_S} s (the protocol's maximum), got {self.ttl_s}"
             )
 
 

@@ -25,6 +25,10 @@ VERSION = 1
 MAGIC = b"CV"
 N_JOINTS = 7
 
+# A command's time-to-live is honoured up to this long (s): a driver clamps a longer ttl
+# to it, so that no single command can keep the arm moving once its sender falls silent.
+MAX_TTL_S = 0.2
+
 _HEADER = struct.Struct("<2sBBI")
 HEADER_SIZE = _HEADER.size  # 8
 
@@ -211,7 +215,8 @@ class JointState:
 
 @dataclass(frozen=True, eq=False)
 class JointVelocityCommand:
-    """Joint-velocity target for the arm, valid for ``ttl`` seconds after ``time``.
+    """Joint-velocity target for the arm, valid for ``ttl`` seconds after its receipt
+    (at most :data:`MAX_TTL_S`: see :attr:`effective_ttl`).
 
     A driver that receives nothing newer before the time-to-live runs out ramps the arm
     to zero velocity under the jerk limits.
@@ -228,6 +233,11 @@ class JointVelocityCommand:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dq", _vec(self.dq, "JointVelocityCommand.dq"))
+
+    @property
+    def effective_ttl(self) -> float:
+        """The time-to-live a driver honours, s: ``ttl`` clamped to :data:`MAX_TTL_S`."""
+        return min(self.ttl, MAX_TTL_S)
 
     def encode(self) -> bytes:
         return _frame(

@@ -287,15 +287,22 @@ class SimDriver:
         cmd, received = self._commands.get()
         if cmd is not None and received > self._cmd_received:
             # Out-of-order commands are ignored, unless the stream had gone stale (a restart).
-            stale = self._cmd is None or time.monotonic() - self._cmd_received > self._cmd.ttl
+            stale = (
+                self._cmd is None or time.monotonic() - self._cmd_received > self._cmd.effective_ttl
+            )
             if cmd.seq > self._last_cmd_seq or stale:
                 self._cmd, self._cmd_received, self._last_cmd_seq = cmd, received, cmd.seq
         if self._cmd is None:
             return np.zeros(N_JOINTS)
-        fresh = time.monotonic() - self._cmd_received <= self._cmd.ttl
+        # The ttl is clamped to the protocol's maximum: one command with a huge ttl and then
+        # silence must not keep the arm moving.
+        fresh = time.monotonic() - self._cmd_received <= self._cmd.effective_ttl
         if not fresh:
             if self._mode is DriverMode.RUNNING:
-                log.info("command watchdog: no command for %.0f ms, stopping", self._cmd.ttl * 1e3)
+                log.info(
+                    "command watchdog: no command for %.0f ms, stopping",
+                    self._cmd.effective_ttl * 1e3,
+                )
                 self._tripped = True
                 self._set_mode(DriverMode.STOPPING)
             return np.zeros(N_JOINTS)

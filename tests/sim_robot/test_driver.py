@@ -11,6 +11,7 @@ import pytest
 
 from civil.runtime.limits import FRANKA
 from civil.runtime.protocol import (
+    MAX_TTL_S,
     CameraFrame,
     DriverMode,
     DriverStatus,
@@ -260,3 +261,24 @@ def test_reset_accepts_a_task_scenario(driver: DriverProcess, session) -> None:
     doc["target"] = "purple cow"
     bad = reset(session, driver.keys, json.dumps(doc), seq=8)
     assert not bad.ok and "purple cow" in bad.message
+
+
+def test_a_huge_ttl_is_clamped_to_the_protocol_maximum(driver: DriverProcess, session) -> None:
+    """One command with ttl = 1e9 s and then silence: the watchdog stops the arm after
+    MAX_TTL_S, not never."""
+    reset(session, driver.keys)
+    states = Recorder(session, driver.keys.state, JointState.decode)
+    status = Recorder(session, driver.keys.status, DriverStatus.decode)
+    pub = session.declare_publisher(driver.keys.command)
+    dq = np.zeros(7)
+    dq[0] = 0.3
+    t_sent = time.monotonic()
+    pub.put(JointVelocityCommand(seq=1, time=time.time(), ttl=1e9, dq=dq, gripper=0.0).encode())
+    pub.undeclare()
+    time.sleep(MAX_TTL_S + 1.0)
+    moving = [s for s, t in zip(states.items, states.times, strict=True) if t > t_sent]
+    assert moving and np.all(np.abs(moving[-1].dq) < 1e-2), moving[-1].dq
+    # It moved at most for the clamped ttl plus the ramps at 0.3 rad/s, not for seconds.
+    assert abs(moving[-1].q[0] - moving[0].q[0]) < 0.3 * (MAX_TTL_S + 0.2)
+    last = status.items[-1]
+    assert last.mode is DriverMode.STOPPED and last.watchdog_tripped
