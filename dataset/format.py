@@ -23,6 +23,18 @@ The collector writes it and the trainer reads it; this module needs only numpy a
     /data/demo_N/obs/ego_pose   (T, 4, 4) float32 world-from-camera of the hand camera
     /play/play_N/...            the same obs, no actions
 
+Physical bounds: ``civil-data check`` (and civil-train before it trains) refuses values
+no recording of an arm can hold, a unit error or a corrupt buffer (1e30), with bounds far
+outside the Franka's ranges so that only such data fails them (``bounds()``):
+
+    state          joint angles within +-2 pi rad (a full turn; the Panda's span +-2.9 rad),
+                   gripper width -0.01 to 1 m (the Panda's opens 0.08 m)
+    actions        joint velocities within +-10 rad/s (the Panda's dq_max is at most 2.61),
+                   the gripper command 0 to 1
+    markers        positions within +-10 m, rotation vector components within +-2 pi rad
+    ego_pose       every entry within +-10 (rotation entries are at most 1; translation m)
+    *_boxes        pixel coordinates within one image's size beyond each edge
+
 Crash safety: while a collection runs, every episode is its own small file in
 ``<out>.parts/`` (written to a temporary name, fsynced, renamed), and ``<out>`` is an
 index whose groups are HDF5 external links to them, itself replaced atomically after each
@@ -32,7 +44,10 @@ completed so far. A clean finish consolidates everything into one self-contained
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator
@@ -52,6 +67,10 @@ CAMERA_OF = {"static_image": "static", "ego_image": "ego"}
 
 class DatasetError(ValueError):
     """A dataset file that is missing, unreadable, or not in this format."""
+
+
+class DatasetBusy(DatasetError):
+    """Another writer holds the dataset's lock."""
 
 
 @dataclass(frozen=True)
@@ -193,14 +212,104 @@ def _atomic_h5(path: Path) -> tuple[Path, Path]:
     return tmp, path
 
 
+class DatasetLock:
+    """One writer at a time on a dataset: ``<out>.lock``, flock'ed while held, holding the
+    writer's pid, and removed on release. A second writer is refused at once
+    (``DatasetBusy``), never made to wait. A writer killed mid-way leaves the file but not
+    the lock (the kernel drops it with the process), and the next writer takes it."""
+
+    def __init__(self, dataset: Path) -> None:
+        self.dataset = Path(dataset)
+        self.path = self.dataset.with_name(self.dataset.name + ".lock")
+        self._fh: Any = None
+
+    @property
+    def held(self) -> bool:
+        return self._fh is not None
+
+    def acquire(self) -> DatasetLock:
+        if self.held:
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fh = open(self.path, "a+")  # noqa: SIM115 (held open for as long as the lock)
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                fh.seek(0)
+                holder = fh.read().strip()
+                fh.close()
+                if exc.errno not in (errno.EAGAIN, errno.EACCES):
+                    raise
+                raise DatasetBusy(
+                    f"{self.dataset} is being written by another process"
+                    + (f" (pid {holder})" if holder.isdigit() else "")
+                    + f": wait for it to finish, or choose another --out ({self.path} is its lock)"
+                ) from None
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fh.fileno()).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            fh.close()  # locked a file its last holder removed on release: take the new one
+        fh.truncate(0)
+        fh.write(str(os.getpid()))
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def release(self) -> None:
+        if self._fh is None:
+            return
+        self.path.unlink(missing_ok=True)  # before unlocking: a waiter then sees it went
+        self._fh.close()
+        self._fh = None
+
+    def __enter__(self) -> DatasetLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
 class DatasetWriter:
     """Adds episodes to a dataset so that an interruption at any moment leaves a
-    readable file with every episode completed so far (see the module docstring)."""
+    readable file with every episode completed so far (see the module docstring).
 
-    def __init__(self, path: Path, meta: DatasetMeta, append: bool = False) -> None:
+    The writer holds the dataset's lock (``DatasetLock``) from its start until
+    ``consolidate`` or ``close``; a second writer on the same file is refused. A ``lock``
+    the caller acquired is the caller's to release."""
+
+    def __init__(
+        self,
+        path: Path,
+        meta: DatasetMeta,
+        append: bool = False,
+        lock: DatasetLock | None = None,
+    ) -> None:
         self.path = Path(path)
         self.parts = self.path.with_name(self.path.name + ".parts")
         self.meta = meta
+        if lock is not None and (not lock.held or lock.dataset != self.path):
+            raise ValueError(f"DatasetWriter: the lock given is not held on {self.path}")
+        self._own_lock = None if lock is not None else DatasetLock(self.path)
+        self._lock = lock or self._own_lock
+        self._refuse(append)
+        self._lock.acquire()
+        try:
+            self._refuse(append)  # again, now that no other writer can change it
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.parts.mkdir(exist_ok=True)
+            self._links: dict[str, list[tuple[str, str, str, int]]] = {"data": [], "play": []}
+            if self.path.exists():
+                self._adopt_existing()
+            self._write_index()
+        except BaseException:
+            self.close()
+            raise
+
+    def _refuse(self, append: bool) -> None:
         if self.path.exists() and not append:
             raise DatasetError(
                 f"{self.path} exists: pass --append to continue it, or choose another --out"
@@ -211,12 +320,11 @@ class DatasetWriter:
             raise DatasetError(
                 f"{self.path} is a symbolic link: write to a copy, or to {self.path.resolve()}"
             )
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.parts.mkdir(exist_ok=True)
-        self._links: dict[str, list[tuple[str, str, str, int]]] = {"data": [], "play": []}
-        if self.path.exists():
-            self._adopt_existing()
-        self._write_index()
+
+    def close(self) -> None:
+        """Release the lock this writer took (the file stays a readable index)."""
+        if self._own_lock is not None:
+            self._own_lock.release()
 
     # Existing content: a consolidated file becomes one more part; an index is re-read.
     def _adopt_existing(self) -> None:
@@ -252,6 +360,8 @@ class DatasetWriter:
     def add(self, episode: Episode, play: bool = False) -> str:
         """Write one episode durably; returns its group name (``demo_N`` or ``play_N``)."""
         top = "play" if play else "data"
+        if not self._lock.held:
+            raise ValueError(f"{self.path}: this writer is closed (its lock was released)")
         if not play and episode.actions is None:
             raise ValueError("a demonstration needs actions")
         name = self._next_name(top)
@@ -289,7 +399,14 @@ class DatasetWriter:
 
         A finished file appended to with nothing added (its adopted copy the only part:
         every episode added is a part of its own) is put back as it was, the same file,
-        not a copy, so a hard link to it still is one."""
+        not a copy, so a hard link to it still is one. The writer's own lock is released
+        then, whether or not it succeeded."""
+        try:
+            self._consolidate()
+        finally:
+            self.close()
+
+    def _consolidate(self) -> None:
         parts = sorted(self.parts.glob("*.h5"))
         if len(parts) == 1 and parts[0].name.startswith("base-"):
             os.replace(parts[0], self.path)
@@ -396,6 +513,56 @@ _DTYPES = {
 _NAN_ALLOWED = {"markers", "static_boxes", "ego_boxes"}
 
 
+TURN = 2 * math.pi  # rad
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Inclusive per-element bounds of one key's per-step value, with each element's name
+    and unit for the message (the module docstring gives the reasons)."""
+
+    low: np.ndarray
+    high: np.ndarray
+    labels: np.ndarray  # str, e.g. "dq1 rad/s"
+
+
+def bounds(meta: DatasetMeta) -> dict[str, Bounds]:
+    """The physical bounds of every float key of the format (see the module docstring)."""
+
+    def per_column(cols: list[tuple[str, float, float, str]]) -> Bounds:
+        return Bounds(
+            np.array([c[1] for c in cols]),
+            np.array([c[2] for c in cols]),
+            np.array([f"{c[0]} {c[3]}".strip() for c in cols]),
+        )
+
+    joints = [(n, -TURN, TURN, "rad") for n in STATE_NAMES[:7]]
+    speeds = [(n, -10.0, 10.0, "rad/s") for n in ACTION_NAMES[:7]]
+    marker = [(f"{a}", -10.0, 10.0, "m") for a in "xyz"]
+    marker += [(f"r{a}", -TURN, TURN, "rad") for a in "xyz"]
+    out = {
+        "state": per_column([*joints, (STATE_NAMES[7], -0.01, 1.0, "m")]),
+        "actions": per_column([*speeds, (ACTION_NAMES[7], 0.0, 1.0, "")]),
+        "markers": per_column(
+            [(f"{obj} {n}", lo, hi, u) for obj in meta.marked for n, lo, hi, u in marker]
+        ),
+        "ego_pose": Bounds(
+            np.full((4, 4), -10.0), np.full((4, 4), 10.0), np.full((4, 4), "ego_pose")
+        ),
+    }
+    k = len(meta.relevant)
+    for cam in ("static", "ego"):
+        c = meta.cameras[cam]
+        size = np.array([c.width, c.height, c.width, c.height], float)
+        names = np.array(
+            [[f"{obj} {n} px" for n in ("x0", "y0", "x1", "y1")] for obj in meta.relevant]
+        )
+        out[f"{cam}_boxes"] = Bounds(
+            np.tile(-size, (k, 1)), np.tile(2 * size, (k, 1)), names.reshape(k, 4)
+        )
+    return out
+
+
 def check(path: Path) -> list[str]:
     """Every problem found in a dataset, one line each; an empty list means it is sound."""
     try:
@@ -405,6 +572,7 @@ def check(path: Path) -> list[str]:
     problems: list[str] = []
     with ds:
         shapes = expected_shapes(ds.meta)
+        limits = bounds(ds.meta)
         if not ds.names():
             problems.append(f"{path}: no demonstrations in /data")
         for play in (False, True):
@@ -412,14 +580,18 @@ def check(path: Path) -> list[str]:
                 where = f"{'play' if play else 'data'}/{name}"
                 try:
                     g = ds.group(name, play)
-                    problems.extend(_check_group(g, where, shapes, play))
+                    problems.extend(_check_group(g, where, shapes, limits, play))
                 except (KeyError, OSError) as exc:
                     problems.append(f"{where}: unreadable ({_first(exc)})")
     return problems
 
 
 def _check_group(
-    g: h5py.Group, where: str, shapes: dict[str, tuple[int, ...]], play: bool
+    g: h5py.Group,
+    where: str,
+    shapes: dict[str, tuple[int, ...]],
+    limits: dict[str, Bounds],
+    play: bool,
 ) -> list[str]:
     problems: list[str] = []
     if "obs" not in g:
@@ -443,12 +615,13 @@ def _check_group(
         if d.dtype != want:
             problems.append(f"{where}/{path}: dtype {d.dtype}, expected {np.dtype(want)}")
             continue
-        if want == np.float32 and key not in _NAN_ALLOWED:
-            values = d[()]
-            if not np.all(np.isfinite(values)):
-                problems.append(
-                    f"{where}/{path}: {int(np.sum(~np.isfinite(values)))} NaN/inf values"
-                )
+        if want != np.float32:
+            continue
+        values = d[()]
+        if key not in _NAN_ALLOWED and not np.all(np.isfinite(values)):
+            problems.append(f"{where}/{path}: {int(np.sum(~np.isfinite(values)))} NaN/inf values")
+        elif key in limits:
+            problems.extend(_check_bounds(values, limits[key], f"{where}/{path}"))
     if lengths and len(set(lengths.values())) > 1:
         detail = ", ".join(f"{k}={v}" for k, v in lengths.items())
         problems.append(f"{where}: lengths disagree ({detail})")
@@ -458,32 +631,75 @@ def _check_group(
         )
     if lengths and min(lengths.values()) == 0:
         problems.append(f"{where}: empty episode")
+    try:
+        _prompts(g, where)
+    except DatasetError as exc:
+        problems.append(str(exc))
     return problems
+
+
+def _check_bounds(values: np.ndarray, b: Bounds, where: str) -> list[str]:
+    """One line if any value lies outside its bounds (NaN, where allowed, is no value)."""
+    with np.errstate(invalid="ignore"):
+        outside = (values < b.low) | (values > b.high)  # NaN compares False
+    if not outside.any():
+        return []
+    excess = np.where(outside, np.maximum(b.low - values, values - b.high), -np.inf)
+    worst = np.unravel_index(int(np.argmax(excess)), values.shape)
+    col = worst[1:]
+    return [
+        f"{where}: {int(outside.sum())} values outside the physical bounds, e.g. step "
+        f"{worst[0]} {b.labels[col]} = {values[worst]:.3g} (allowed {b.low[col]:g} to "
+        f"{b.high[col]:g}; civil.dataset.format.bounds)"
+    ]
+
+
+def _prompts(g: h5py.Group, where: str) -> list[str]:
+    raw = g.attrs.get("prompts", "[]")
+    try:
+        prompts = json.loads(raw)
+    except (TypeError, ValueError):
+        prompts = None
+    if not isinstance(prompts, list) or not all(isinstance(p, str) for p in prompts):
+        shown = str(raw)[:40].replace("\n", " ")
+        raise DatasetError(f"{where}: prompts is not a JSON list of strings ({shown!r})")
+    return prompts
 
 
 def info(path: Path) -> str:
     """A human-readable summary of a dataset."""
     with Dataset(path) as ds:
-        m = ds.meta
-        demos = [ds.group(n) for n in ds.names()]
-        plays = [ds.group(n, play=True) for n in ds.names(play=True)]
-        steps = [int(g.attrs["num_samples"]) for g in demos]
-        seen = sum(bool(g.attrs.get("seen", False)) for g in demos)
-        lines = [
-            f"{path}",
-            f"  task {m.task}, {m.frame_rate_hz:g} Hz, format {m.format_version}",
-            f"  demonstrations {len(demos)} ({sum(steps)} steps, "
-            f"{min(steps, default=0)}-{max(steps, default=0)} per episode; target region seen: {seen})",
-            f"  play episodes {len(plays)} ({sum(int(g.attrs['num_samples']) for g in plays)} steps)",
-            "  cameras " + ", ".join(f"{k} {v.width}x{v.height}" for k, v in m.cameras.items()),
-            f"  markers d_b={m.marker_dim} on {', '.join(m.marked)}",
-            f"  relevant objects {', '.join(m.relevant)}",
-        ]
-        if demos:
-            prompts = sorted({p for g in demos for p in json.loads(g.attrs.get("prompts", "[]"))})
-            lines.append("  prompts " + " | ".join(prompts))
-            markers = np.concatenate([g["obs/markers"][()] for g in demos])
-            lines.append(
-                f"  marker readings missing (NaN) {np.isnan(markers[:, 0]).mean() * 100:.1f}% of steps"
-            )
-        return "\n".join(lines)
+        try:
+            return _info(ds, path)
+        except (KeyError, OSError, ValueError) as exc:
+            if isinstance(exc, DatasetError):
+                raise
+            raise DatasetError(
+                f"{path}: unreadable ({_first(exc)}); civil-data check lists every problem"
+            ) from None
+
+
+def _info(ds: Dataset, path: Path) -> str:
+    m = ds.meta
+    demos = [ds.group(n) for n in ds.names()]
+    plays = [ds.group(n, play=True) for n in ds.names(play=True)]
+    steps = [int(g.attrs["num_samples"]) for g in demos]
+    seen = sum(bool(g.attrs.get("seen", False)) for g in demos)
+    lines = [
+        f"{path}",
+        f"  task {m.task}, {m.frame_rate_hz:g} Hz, format {m.format_version}",
+        f"  demonstrations {len(demos)} ({sum(steps)} steps, "
+        f"{min(steps, default=0)}-{max(steps, default=0)} per episode; target region seen: {seen})",
+        f"  play episodes {len(plays)} ({sum(int(g.attrs['num_samples']) for g in plays)} steps)",
+        "  cameras " + ", ".join(f"{k} {v.width}x{v.height}" for k, v in m.cameras.items()),
+        f"  markers d_b={m.marker_dim} on {', '.join(m.marked)}",
+        f"  relevant objects {', '.join(m.relevant)}",
+    ]
+    if demos:
+        prompts = sorted({p for g in demos for p in _prompts(g, g.name.lstrip("/"))})
+        lines.append("  prompts " + " | ".join(prompts))
+        markers = np.concatenate([g["obs/markers"][()] for g in demos])
+        lines.append(
+            f"  marker readings missing (NaN) {np.isnan(markers[:, 0]).mean() * 100:.1f}% of steps"
+        )
+    return "\n".join(lines)

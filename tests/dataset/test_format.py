@@ -17,6 +17,7 @@ import pytest
 from civil.dataset.format import (
     CameraInfo,
     Dataset,
+    DatasetBusy,
     DatasetError,
     DatasetMeta,
     DatasetWriter,
@@ -44,8 +45,12 @@ def episode(t: int, seed: int, play: bool = False) -> Episode:
     rng = np.random.default_rng(seed)
     markers = rng.normal(size=(t, 6)).astype(np.float32)
     markers[::3] = np.nan  # not seen on every third frame
+    # within the physical bounds: joints in rad, the gripper's width in m, rad/s, 0/1
+    state = np.hstack([rng.uniform(-2.8, 2.8, (t, 7)), rng.uniform(0, 0.08, (t, 1))])
+    actions = np.hstack([rng.uniform(-2, 2, (t, 7)), rng.integers(0, 2, (t, 1))])
+    state, actions = state.astype(np.float32), actions.astype(np.float32)
     return Episode(
-        state=rng.normal(size=(t, 8)).astype(np.float32),
+        state=state,
         static_image=rng.integers(0, 255, (t, 200, 200, 3), dtype=np.uint8),
         ego_image=rng.integers(0, 255, (t, 84, 84, 3), dtype=np.uint8),
         markers=markers,
@@ -54,7 +59,7 @@ def episode(t: int, seed: int, play: bool = False) -> Episode:
         static_mask=rng.integers(0, 2, (t, 200, 200), dtype=np.uint8),
         ego_mask=rng.integers(0, 2, (t, 84, 84), dtype=np.uint8),
         ego_pose=np.tile(np.eye(4, dtype=np.float32), (t, 1, 1)),
-        actions=None if play else rng.normal(size=(t, 8)).astype(np.float32),
+        actions=None if play else actions,
         attrs={
             "scenario": "{}",
             "prompts": ["pick up the red block"],
@@ -242,3 +247,129 @@ def test_kill_9_at_any_moment_leaves_a_readable_file_and_append_continues(tmp_pa
             n = len(ds.names())
         assert n >= int(first) > done_before
         done_before = n
+
+
+def _finished(out: Path, *lengths: int) -> Path:
+    writer = DatasetWriter(out, meta())
+    for i, t in enumerate(lengths):
+        writer.add(episode(t, i))
+    writer.consolidate()
+    return out
+
+
+def test_check_refuses_values_no_arm_can_record(tmp_path: Path) -> None:
+    out = _finished(tmp_path / "d.hdf5", 5, 5, 5, 5)
+    with h5py.File(out, "a") as f:
+        f["data/demo_0/actions"][2, 3] = 1e30  # finite, and absurd
+        f["data/demo_1/obs/state"][1, 7] = 5.0  # a gripper 5 m wide
+        f["data/demo_2/obs/markers"][1, 0] = -1e6  # a marker 1000 km away (NaN stays allowed)
+        f["data/demo_3/actions"][0, 7] = 3.0  # the gripper command is 0 to 1
+    problems = check(out)
+    assert len(problems) == 4 and all("\n" not in p for p in problems), problems
+    assert problems[0].startswith("data/demo_0/actions: 1 values outside the physical bounds")
+    assert "step 2 dq4 rad/s = 1e+30 (allowed -10 to 10" in problems[0]
+    assert "data/demo_1/obs/state" in problems[1] and "gripper_width m = 5" in problems[1]
+    assert "data/demo_2/obs/markers" in problems[2] and "red block x m = -1e+06" in problems[2]
+    assert "data/demo_3/actions" in problems[3] and "gripper = 3" in problems[3]
+    bad = subprocess.run(
+        [sys.executable, "-m", "civil.dataset.cli", "check", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 1 and bad.stdout.count("\n") == 4
+
+
+def test_bad_prompts_and_a_dangling_external_link_are_one_line_in_info_and_check(
+    tmp_path: Path,
+) -> None:
+    def info_cli(path: Path) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "civil.dataset.cli", "info", str(path)],
+            capture_output=True,
+            text=True,
+        )
+
+    prompts = _finished(tmp_path / "p.hdf5", 5)
+    with h5py.File(prompts, "a") as f:
+        f["data/demo_0"].attrs["prompts"] = "{not json"
+    linked = _finished(tmp_path / "x.hdf5", 5)
+    with h5py.File(linked, "a") as f:
+        f["data/demo_1"] = h5py.ExternalLink("nowhere.h5", "/data/demo_0")
+    for path, what in ((prompts, "prompts is not a JSON list"), (linked, "unreadable")):
+        r = info_cli(path)
+        assert r.returncode == 2 and r.stdout == "", r.stderr
+        assert r.stderr.count("\n") == 1 and what in r.stderr, r.stderr
+    assert check(prompts) == ["data/demo_0: prompts is not a JSON list of strings ('{not json')"]
+    assert len(check(linked)) == 1 and "data/demo_1: unreadable" in check(linked)[0]
+    assert info_cli(_finished(tmp_path / "ok.hdf5", 5)).returncode == 0
+
+
+HOLDER_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    from pathlib import Path
+    from tests.dataset.test_format import episode, meta
+    from civil.dataset.format import DatasetWriter
+    w = DatasetWriter(Path({out!r}), meta(), append=True)
+    w.add(episode(5, 100))
+    print("holding", flush=True)
+    sys.stdin.readline()  # the lock is held until the test says go on
+    w.add(episode(6, 101))
+    w.consolidate()
+    """
+)
+
+
+def test_a_second_writer_is_refused_while_another_process_writes(tmp_path: Path) -> None:
+    """Two processes on one file: the second is refused at once, touching nothing, until
+    the first has finished; a lock left by a writer killed with -9 stops no one."""
+    out = _finished(tmp_path / "d.hdf5", 5)
+    root = Path(__file__).parents[2]
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER_SCRIPT.format(out=str(out))],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=root,
+    )
+    try:
+        assert holder.stdout.readline() == "holding\n"
+        index = out.read_bytes()
+        with pytest.raises(DatasetBusy, match=rf"another process \(pid {holder.pid}\)"):
+            DatasetWriter(out, meta(), append=True)
+        assert out.read_bytes() == index
+        holder.stdin.write("go on\n")
+        holder.stdin.flush()
+        assert holder.wait(60) == 0
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+    assert not (tmp_path / "d.hdf5.lock").exists() and check(out) == []
+    with Dataset(out) as ds:
+        assert [len(ds.episode(n)) for n in ds.names()] == [5, 5, 6]
+    killed = subprocess.Popen(
+        [sys.executable, "-c", HOLDER_SCRIPT.format(out=str(out))],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=root,
+    )
+    assert killed.stdout.readline() == "holding\n"
+    killed.kill()
+    killed.wait()
+    assert (tmp_path / "d.hdf5.lock").exists()  # left behind, but no longer locked
+    w = DatasetWriter(out, meta(), append=True)
+    assert w.counts == (4, 0)
+    w.consolidate()
+    assert not (tmp_path / "d.hdf5.lock").exists()
+    with pytest.raises(ValueError, match="closed"):
+        w.add(episode(5, 7))
+
+
+def test_a_writer_refused_for_its_metadata_leaves_the_lock_free(tmp_path: Path) -> None:
+    out = _finished(tmp_path / "d.hdf5", 5)
+    other = DatasetMeta(**{**meta().__dict__, "task": "stack"})
+    with pytest.raises(DatasetError, match="task"):
+        DatasetWriter(out, other, append=True)
+    assert not (tmp_path / "d.hdf5.lock").exists()
+    DatasetWriter(out, meta(), append=True).consolidate()
