@@ -21,6 +21,10 @@ moment before stopping the recording. Stack's success is the release itself: end
 a demonstration holds one frame of the gripper opening, too few for a policy to learn when
 to let go.
 
+One collector at a time writes a file: it holds the dataset's lock (``<out>.lock``) from
+before it reads what an appended file holds until the file is consolidated, and a second
+``civil-collect`` on the same ``--out`` is refused with one line.
+
 Play episodes put the task's objects in new places (drawn from the test distribution, with
 seeds no evaluation uses) and record observations, markers and masks, but no actions.
 """
@@ -48,6 +52,7 @@ from civil.dataset.format import (
     CameraInfo,
     Dataset,
     DatasetError,
+    DatasetLock,
     DatasetMeta,
     DatasetWriter,
     Episode,
@@ -321,10 +326,18 @@ def _resume_points(path: Path) -> tuple[int, int]:
 
 
 def collect(
-    config: CollectConfig, ground: Callable[[list[str], Scenario], tuple[str, ...]]
+    config: CollectConfig,
+    ground: Callable[[list[str], Scenario], tuple[str, ...]],
+    lock: DatasetLock | None = None,
 ) -> CollectReport:
     """Record until the file holds ``config.episodes`` demonstrations and ``config.play``
-    play episodes (counting what an appended file already had)."""
+    play episodes (counting what an appended file already had).
+
+    The dataset's lock is held for the whole collection: ``lock``, held, if the caller
+    took it (and releases it), else one taken and released here."""
+    if lock is None:
+        with DatasetLock(config.out) as own:
+            return collect(config, ground, own)
     from tqdm import tqdm  # noqa: PLC0415
 
     report = CollectReport()
@@ -342,7 +355,7 @@ def collect(
         env.reset(reference)
         box_order = annotator.relevant(env, reference)
         meta = dataset_meta(config.task, config.control_hz, reference.marked, box_order)
-        writer = DatasetWriter(config.out, meta, append=config.append)
+        writer = DatasetWriter(config.out, meta, append=config.append, lock=lock)
         have_demos, have_play = writer.counts
         report.wanted = max(0, config.episodes - have_demos)
         want_play = max(0, config.play - have_play)
@@ -491,7 +504,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         if config.scenarios is not None:
             load_scenarios(config.scenarios)  # validate before loading any model
-        report = collect(config, packaged_grounder())
+        with DatasetLock(config.out) as lock:  # a second collector refused before it too
+            report = collect(config, packaged_grounder(), lock)
     except KeyboardInterrupt:
         print(
             f"civil-collect: interrupted; {args.out} holds the episodes completed so far (--append continues it)",

@@ -201,3 +201,54 @@ def test_a_collection_resumed_on_a_complete_file_adds_nothing_and_keeps_the_file
     assert out.stat().st_ino == shared.stat().st_ino and out.stat().st_nlink == 2
     assert out.read_bytes() == tiny_pick_dataset.read_bytes()
     assert not out.with_name("pick.hdf5.parts").exists()
+
+
+def test_a_second_collector_on_one_file_is_refused_while_the_first_writes(
+    tmp_path: Path,
+) -> None:
+    """Two real civil-collect processes on one file: the second is refused with one line
+    (before it loads any model), the first holds the lock until its file is finished,
+    and its episodes are all there."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from civil.dataset.format import Dataset, check
+
+    out = tmp_path / "pick.hdf5"
+    lock = tmp_path / "pick.hdf5.lock"
+
+    def civil_collect(*extra: str) -> list[str]:
+        return [sys.executable, "-m", "civil.sim_robot.collect", "--task", "pick", "--out",
+                str(out), "--episodes", "1", "--no-progress", *extra]  # fmt: skip
+
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    first = subprocess.Popen(
+        civil_collect(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (lock.exists() and lock.read_text() == str(first.pid)):
+            assert first.poll() is None, first.communicate()
+            assert time.monotonic() < deadline, "the first collector took no lock"
+            time.sleep(0.05)
+        second = subprocess.run(
+            civil_collect("--append"), capture_output=True, text=True, env=env, timeout=120
+        )
+        still_writing = first.poll() is None
+        assert second.returncode == 2, second.stderr
+        # pybullet's own banner aside (its C library prints it on import)
+        lines = [x for x in second.stderr.splitlines() if not x.startswith("pybullet build")]
+        assert len(lines) == 1 and lines[0].startswith("civil-collect: "), second.stderr
+        assert "is being written by another process" in lines[0]
+        assert f"(pid {first.pid})" in lines[0]
+        assert still_writing, "the first collector ended before the second was refused"
+        _, stderr = first.communicate(timeout=600)
+        assert first.returncode == 0, stderr
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert not lock.exists() and check(out) == []
+    with Dataset(out) as ds:
+        assert len(ds.names()) == 1
