@@ -12,7 +12,9 @@ trains its causal encoders anew, with the checkpoint's recipe.
 
 After every epoch the training writes its state to ``OUT.state`` and removes it once
 ``OUT`` is written; ``--resume`` goes on from a state an interrupted run of the same
-command left. Under ``torchrun --nproc_per_node N -m civil.trainer ...`` it trains with
+command left. The dataset must first pass ``civil-data check`` (shapes, dtypes, NaN,
+physical bounds, empty episodes); the first problem found is one line and exit 2.
+Under ``torchrun --nproc_per_node N -m civil.trainer ...`` it trains with
 DistributedDataParallel and rank 0 writes the checkpoint.
 """
 
@@ -25,7 +27,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from civil.dataset.format import DatasetError
+from civil.dataset.format import DatasetError, check
 from civil.trainer.config import DEVICES, METHODS, PRESETS, TrainConfig, preset, with_settings
 
 # What --set may change with --phase2-from; the rest of the recipe is the checkpoint's.
@@ -150,6 +152,19 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def check_data(path: Path) -> None:
+    """Refuse a dataset that ``civil-data check`` refuses, before anything trains: its
+    first problem, and how many more there are, as one line (``DatasetError``)."""
+    problems = check(path)
+    if not problems:
+        return
+    first = problems[0] if problems[0].startswith(str(path)) else f"{path}: {problems[0]}"
+    more = len(problems) - 1
+    if more:
+        first += f" (and {more} more problem{'s' if more > 1 else ''}: civil-data check {path})"
+    raise DatasetError(first)
+
+
 def _init_weights(path: Path | None) -> dict | None:
     import torch  # noqa: PLC0415
 
@@ -186,6 +201,7 @@ def _run(args: argparse.Namespace) -> int:
         config = phase2_recipe(args, phase1_from.config)
     else:
         config = recipe(args)
+    check_data(args.data)
     init = _init_weights(args.init_weights)
     distributed = init_distributed()
     rank = torch.distributed.get_rank() if distributed else 0
