@@ -331,9 +331,10 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
                     time.sleep(0.05)
                     st, _ = status.get()
                     loop.wait_ready(
+                        reply.episode,
                         after_driver_time=st.time
                         if st is not None and st.episode == reply.episode
-                        else -1.0
+                        else -1.0,
                     )
                     outcome = loop.run_episode(reply.episode)
                 except SafetyStop as exc:

@@ -19,7 +19,7 @@ import numpy as np
 from civil.runtime.cameras import Camera
 from civil.runtime.controller import ArmController
 from civil.runtime.policy import ModelOutputError, PolicyRunner, StaticFeatures
-from civil.runtime.protocol import DriverStatus, JointState
+from civil.runtime.protocol import DriverMode, DriverStatus, JointState
 from civil.runtime.telemetry import Event, Telemetry, Tick
 from civil.runtime.transport import Latest
 
@@ -108,6 +108,22 @@ class PolicyLoop:
         if not self.driver_alive():
             raise SafetyStop("driver_lost", "the driver disappeared")
 
+    def _check_driver(self, episode: int) -> DriverStatus | None:
+        """The driver's status for this episode; a FAULT, or a stop the runtime did not ask
+        for (its watchdog's, or any other), ends the episode."""
+        status, _ = self.status.get()
+        if status is None or status.episode != episode:
+            return status
+        error = f": {status.last_error}" if status.last_error else ""
+        if status.mode is DriverMode.FAULT:
+            raise SafetyStop("driver_fault", f"the driver reports FAULT{error}")
+        if status.mode in (DriverMode.STOPPING, DriverMode.STOPPED):
+            why = "its command watchdog tripped" if status.watchdog_tripped else "unasked"
+            raise SafetyStop(
+                "driver_stopped", f"the driver stopped the arm ({why}: {status.mode.name}){error}"
+            )
+        return status
+
     def _state(self, now: float) -> JointState:
         state, received = self.states.get()
         if state is None or now - received > self.stale_s:
@@ -127,11 +143,12 @@ class PolicyLoop:
             )
         return frame
 
-    def wait_ready(self, after_driver_time: float = -1.0) -> None:
+    def wait_ready(self, episode: int, after_driver_time: float = -1.0) -> None:
         """Block until a joint state and both cameras' frames newer than a driver time."""
         deadline = time.monotonic() + self.config.ready_timeout_s
         while time.monotonic() < deadline:
             self._check_alive()
+            self._check_driver(episode)
             state, _ = self.states.get()
             frames = [c.latest() for c in self.cameras.values()]
             if (
@@ -226,7 +243,7 @@ class PolicyLoop:
             )
             if streak >= self.config.miss_streak:
                 raise SafetyStop("deadline_misses", f"{streak} policy deadlines missed in a row")
-            status, _ = self.status.get()
+            status = self._check_driver(episode)
             if status is not None and status.episode == episode and status.success:
                 success = True
                 break
