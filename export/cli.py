@@ -9,6 +9,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from civil.runtime.model_dir import GraphSpec, TensorSpec
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,12 +44,13 @@ def main(argv: list[str] | None = None) -> int:
         try:
             meta, sessions = verify(args.check)
             for role, sess in sessions.items():
-                outputs = sess.run(None, zero_inputs(meta.graphs[role]))
-                for spec, value in zip(meta.graphs[role].outputs, outputs, strict=True):
-                    if tuple(value.shape) != spec.shape:
-                        raise ModelDirError(
-                            f"{role}: output {spec.name} has shape {value.shape}, declared {spec.shape}"
-                        )
+                for what, inputs in (
+                    ("zero", zero_inputs(meta.graphs[role])),
+                    ("random", _random_inputs(meta.graphs[role])),
+                ):
+                    outputs = sess.run(None, inputs)
+                    for spec, value in zip(meta.graphs[role].outputs, outputs, strict=True):
+                        _check_output(role, spec, value, what)
         except ModelDirError as exc:
             print(f"civil-export: {exc}", file=sys.stderr)
             return 1
@@ -76,6 +83,30 @@ def main(argv: list[str] | None = None) -> int:
             f"{i['ego_encoder_int8_ms']:.2f} ms ({i['ego_encoder_speedup']:.2f}x)"
         )
     return 0
+
+
+def _random_inputs(graph: GraphSpec) -> dict[str, np.ndarray]:
+    """Seeded inputs of a graph: images of random pixels, standard normal features."""
+    rng = np.random.default_rng(0)
+    return {
+        t.name: rng.integers(0, 256, t.shape, dtype=np.uint8)
+        if t.dtype == "uint8"
+        else rng.standard_normal(t.shape).astype(np.float32)
+        for t in graph.inputs
+    }
+
+
+def _check_output(role: str, spec: TensorSpec, value: np.ndarray, inputs: str) -> None:
+    from civil.runtime.model_dir import ModelDirError  # noqa: PLC0415
+
+    if tuple(value.shape) != spec.shape:
+        raise ModelDirError(
+            f"{role}: output {spec.name} has shape {value.shape}, declared {spec.shape}"
+        )
+    if not np.all(np.isfinite(value)):
+        raise ModelDirError(
+            f"{role}: output {spec.name} is not finite (NaN or inf) on {inputs} inputs"
+        )
 
 
 if __name__ == "__main__":

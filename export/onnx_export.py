@@ -19,6 +19,7 @@ import contextlib
 import io
 import json
 import logging
+import math
 import shutil
 import tempfile
 import time
@@ -288,6 +289,28 @@ def _ort(path: Path) -> Any:
     return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
 
 
+def check_meta(ck: Checkpoint, checkpoint: Path) -> None:
+    """The checkpoint's metadata holds what the export writes (task, frame rate, both
+    cameras' sizes), or ``ExportError`` names the first field that does not."""
+    from civil.dataset.format import CameraInfo  # noqa: PLC0415
+
+    meta = ck.meta if isinstance(ck.meta, dict) else {}
+    where = f"{checkpoint}: metadata"
+    if not isinstance(meta.get("task"), str) or not meta["task"]:
+        raise ExportError(f"{where} has no task (a checkpoint written by civil-train has)")
+    rate = meta.get("frame_rate_hz")
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < rate < math.inf:
+        raise ExportError(f"{where}: frame_rate_hz must be a positive number of Hz, got {rate!r}")
+    cameras = meta.get("cameras")
+    for cam in ("static", "ego"):
+        info = cameras.get(cam) if isinstance(cameras, dict) else None
+        try:
+            CameraInfo(**info)
+        except (TypeError, ValueError) as exc:
+            detail = "missing" if info is None else str(exc).splitlines()[0]
+            raise ExportError(f"{where}: camera {cam!r} {detail}") from None
+
+
 def _parity(
     module: nn.Module, path: Path, ins: tuple[TensorSpec, ...], inputs: list[tuple[np.ndarray, ...]]
 ) -> dict[str, float]:
@@ -300,7 +323,10 @@ def _parity(
             want = module(*(torch.from_numpy(a) for a in example))
         want = want if isinstance(want, tuple) else (want,)
         for name, g, w in zip(names, got, want, strict=True):
-            worst[name] = max(worst[name], float(np.max(np.abs(g - w.numpy()))))
+            both = np.concatenate([np.ravel(g), np.ravel(w.numpy())])
+            err = float(np.max(np.abs(g - w.numpy()))) if np.all(np.isfinite(both)) else math.nan
+            if not err <= worst[name]:  # NaN too, which max() would drop
+                worst[name] = err
     return worst
 
 
@@ -325,6 +351,7 @@ def export(
     checkpoint, out = Path(checkpoint), Path(out)
     _prepare_out(out)
     ck = load_checkpoint(checkpoint)
+    check_meta(ck, checkpoint)
     rng = np.random.default_rng(seed)
     sp = specs(ck)
     graphs = _graphs(ck)
@@ -341,6 +368,11 @@ def export(
             worst = _parity(module, path, ins, parity_inputs[role])
             for name, err in worst.items():
                 report.parity_max_abs[f"{role}.{name}"] = err
+                if math.isnan(err):
+                    raise ExportError(
+                        f"parity check failed: {role} output {name} is not finite (NaN or inf) "
+                        "in torch or onnxruntime on the parity inputs; nothing exported"
+                    )
                 if not err <= PARITY_TOLERANCE:
                     raise ExportError(
                         f"parity check failed: {role} output {name} differs from torch by {err:.3g} (> {PARITY_TOLERANCE})"

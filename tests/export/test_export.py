@@ -195,3 +195,82 @@ def test_re_export_replaces_a_previous_export(tmp_path: Path) -> None:
     assert (tmp_path / "out" / META_FILE).read_text() != first
     assert verify(tmp_path / "out")[0].method == "bc"
     assert _leftovers(tmp_path) == []
+
+
+def _export_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "civil.export.cli", *args], capture_output=True, text=True
+    )
+
+
+@pytest.mark.parametrize("spoilt", ["every weight", "the action scale"])
+def test_a_model_whose_outputs_are_nan_fails_parity_and_is_not_exported(
+    tmp_path: Path, spoilt: str
+) -> None:
+    """NaN == NaN is no parity: max(0.0, nan) is 0.0, and an all-NaN model once exported."""
+    cfg = preset("fast", "civil")
+    model = CivilModel(cfg.model, with_causal=True)
+    with torch.no_grad():
+        if spoilt == "every weight":
+            for p in model.parameters():
+                p.fill_(float("nan"))
+        else:
+            model.action_std.fill_(float("nan"))
+    save_checkpoint(tmp_path / "model.pt", model.eval(), cfg, META, {"epoch": []})
+    r = _export_cli(str(tmp_path / "model.pt"), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.count("\n") == 1 and "is not finite (NaN or inf)" in r.stderr, r.stderr
+    if spoilt == "the action scale":
+        assert "policy output action" in r.stderr
+    assert not (tmp_path / "out").exists() and _leftovers(tmp_path) == []
+
+
+def test_check_refuses_a_directory_whose_outputs_are_nan(exported: Path) -> None:
+    import onnx
+    from onnx import numpy_helper
+
+    from civil.common.digest import sha256_file
+
+    path = exported / "policy.onnx"
+    graph = onnx.load(str(path))
+    for i, init in enumerate(graph.graph.initializer):
+        w = numpy_helper.to_array(init)
+        if w.dtype == np.float32:
+            new = numpy_helper.from_array(np.full_like(w, np.nan), init.name)
+            graph.graph.initializer[i].CopyFrom(new)
+    onnx.save(graph, str(path))
+    doc = json.loads((exported / META_FILE).read_text())
+    doc["graphs"]["policy"]["sha256"] = sha256_file(path)  # a consistent directory
+    (exported / META_FILE).write_text(json.dumps(doc))
+    verify(exported)  # files and metadata agree: only running it shows the NaN
+    r = _check(exported)
+    assert r.returncode == 1 and r.stdout == "", r.stdout
+    assert (
+        r.stderr
+        == "civil-export: policy: output action is not finite (NaN or inf) on zero inputs\n"
+    )
+
+
+@pytest.mark.parametrize(
+    ("meta", "message"),
+    [
+        ({}, "metadata has no task"),
+        ({**META, "frame_rate_hz": 0.0}, "frame_rate_hz must be a positive number of Hz"),
+        ({**META, "cameras": {"static": META["cameras"]["static"]}}, "camera 'ego' missing"),
+        (
+            {**META, "cameras": {**META["cameras"], "ego": {**META["cameras"]["ego"], "width": 0}}},
+            "camera 'ego' CameraInfo size must be positive",
+        ),
+    ],
+    ids=["empty", "no rate", "no ego camera", "zero width"],
+)
+def test_a_checkpoint_with_incomplete_metadata_is_one_line(
+    tmp_path: Path, meta: dict, message: str
+) -> None:
+    cfg = preset("fast", "civil")
+    model = CivilModel(cfg.model, with_causal=True)
+    save_checkpoint(tmp_path / "model.pt", model.eval(), cfg, meta, {"epoch": []})
+    r = _export_cli(str(tmp_path / "model.pt"), "--out", str(tmp_path / "out"))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+    assert not (tmp_path / "out").exists() and _leftovers(tmp_path) == []
