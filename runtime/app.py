@@ -31,6 +31,7 @@ from civil.runtime.protocol import (
     ProtocolError,
     ResetReply,
     ResetRequest,
+    parse_document,
 )
 from civil.runtime.telemetry import Event, Telemetry, TelemetrySettings
 from civil.runtime.transport import (
@@ -230,6 +231,41 @@ def _reset(session: zenoh.Session, keys: Keys, doc: str, seq: int) -> ResetReply
     return reply
 
 
+# A reset reply's scenario: the fields the runtime reads, and the JSON types they may have.
+_SCENARIO_FIELDS: dict[str, tuple[type, ...]] = {
+    "task": (str,),
+    "split": (str,),
+    "seed": (int,),
+    "seen": (bool,),
+    "target": (str,),
+    "in_gripper": (str,),
+    "scene": (dict,),
+}
+
+
+def scenario_of(reply: ResetReply) -> dict[str, Any]:
+    """The scenario a successful reset reply says it loaded (docs/protocol.md, RESET_REPLY):
+    a message that begins with ``{`` is one JSON object whose known fields have their
+    documented types (null allowed); any other message is a confirmation, and says none."""
+    if not reply.message.startswith("{"):
+        return {}
+    try:
+        doc = parse_document(reply.message, "the reset reply's scenario")
+    except ProtocolError as exc:
+        raise RunError(f"malformed reset reply: {exc}") from None
+    if not isinstance(doc, dict):
+        raise RunError("malformed reset reply: its scenario is not one JSON object")
+    for name, types in _SCENARIO_FIELDS.items():
+        value = doc.get(name)
+        bad_int = name == "seed" and isinstance(value, bool)
+        if value is not None and (not isinstance(value, types) or bad_int):
+            raise RunError(
+                f"malformed reset reply: scenario field {name!r} must be "
+                f"{' or '.join(t.__name__ for t in types)} or null, got {value!r:.60}"
+            )
+    return doc
+
+
 def reset_robot(
     session: zenoh.Session, keys: Keys, controller: ArmController, doc: str, seq: int
 ) -> tuple[ResetReply, dict[str, Any]]:
@@ -243,7 +279,7 @@ def reset_robot(
     """
     with controller.silent():
         reply = _reset(session, keys, doc, seq)
-        meta = json.loads(reply.message) if reply.message.startswith("{") else {}
+        meta = scenario_of(reply)
         controller.reset(gripper_closed=bool(meta.get("in_gripper")))
     return reply, meta
 
@@ -378,6 +414,8 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
             summary.stopped_by = exc.reason
             summary.stop_detail = str(exc)
             telemetry.put(Event(time.monotonic() - loop.t0, f"safety stop: {exc}", level="ERROR"))
+        except RunError:
+            raise  # one line for the user, after the arm stopped (below)
         except Exception as exc:
             summary.stopped_by = "exception"
             summary.stop_detail = f"{type(exc).__name__}: {exc}"

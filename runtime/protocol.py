@@ -13,11 +13,12 @@ numbers where they are not allowed) raises :class:`ProtocolError` and nothing el
 from __future__ import annotations
 
 import enum
+import json
 import math
 import re
 import struct
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -28,6 +29,11 @@ N_JOINTS = 7
 # A command's time-to-live is honoured up to this long (s): a driver clamps a longer ttl
 # to it, so that no single command can keep the arm moving once its sender falls silent.
 MAX_TTL_S = 0.2
+
+# JSON documents (a reset request's scene, a reset reply's scenario) are at most this
+# many bytes and nest at most this deep; anything larger is refused before it is parsed.
+MAX_DOCUMENT_BYTES = 65536
+MAX_DOCUMENT_DEPTH = 16
 
 _HEADER = struct.Struct("<2sBBI")
 HEADER_SIZE = _HEADER.size  # 8
@@ -175,6 +181,44 @@ def _vec(values: object, what: str) -> np.ndarray:
         raise ValueError(f"{what} must have {N_JOINTS} values, got {a.shape}")
     a.setflags(write=False)
     return a
+
+
+def _depth(doc: Any) -> int:
+    """How deep the arrays and objects of a parsed JSON document nest (iterative)."""
+    deepest = 0
+    todo = [(doc, 1)]
+    while todo:
+        node, depth = todo.pop()
+        if isinstance(node, dict | list):
+            deepest = max(deepest, depth)
+            todo.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return deepest
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
+def parse_document(text: str, what: str) -> Any:
+    """Parse a JSON document of the protocol (a reset request's scene, a reset reply's
+    scenario) within :data:`MAX_DOCUMENT_BYTES` and :data:`MAX_DOCUMENT_DEPTH`.
+
+    Raises :class:`ProtocolError` naming ``what`` for anything else: too large, too deep,
+    not JSON, NaN or infinity, an integer of more digits than Python parses.
+    """
+    size = len(text.encode("utf-8"))
+    if size > MAX_DOCUMENT_BYTES:
+        raise ProtocolError(f"{what} is {size} bytes, at most {MAX_DOCUMENT_BYTES} allowed")
+    try:
+        doc = json.loads(text, parse_constant=_no_constant)
+    except RecursionError:
+        raise ProtocolError(f"{what} nests deeper than {MAX_DOCUMENT_DEPTH}") from None
+    except ValueError as exc:
+        raise ProtocolError(f"{what} is not valid JSON ({exc})") from None
+    depth = _depth(doc)
+    if depth > MAX_DOCUMENT_DEPTH:
+        raise ProtocolError(f"{what} nests {depth} deep, at most {MAX_DOCUMENT_DEPTH}")
+    return doc
 
 
 # ---------------------------------------------------------------- messages

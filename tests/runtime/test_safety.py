@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from civil.runtime.protocol import DriverMode
+from civil.runtime.app import scenario_of
+from civil.runtime.protocol import DriverMode, ResetReply, ResetRequest
 from tests.runtime.minidriver import MiniDriver
 
 pytestmark = pytest.mark.realtime
@@ -84,3 +85,47 @@ def test_a_driver_fault_or_unasked_stop_ends_the_run(mode: DriverMode, reason: s
         assert cmds and abs(cmds[-1].command.dq).max() < 1e-4
     finally:
         d.close()
+
+
+@pytest.mark.parametrize(
+    ("message", "said"),
+    [
+        ("{not json", "not valid JSON"),
+        ('{"seed": 1.5}', "'seed' must be int"),
+        ('{"in_gripper": true}', "'in_gripper' must be str"),
+        ('{"a": ' + "[" * 40 + "]" * 40 + "}", "nests"),
+    ],
+)
+def test_a_malformed_reset_reply_is_one_line(message: str, said: str) -> None:
+    """A reply whose message starts with "{" is a scenario, strictly; otherwise one line."""
+
+    def reply(request: ResetRequest, episode: int) -> ResetReply:
+        return ResetReply(seq=request.seq, ok=True, episode=episode, message=message)
+
+    d = MiniDriver("badreply", reply=reply)
+    try:
+        proc = civil_run_attached(d, "--episodes", "1")
+        _out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2, err[-2000:]
+        assert err.count("\n") == 1 and "malformed reset reply" in err and said in err, err
+    finally:
+        d.close()
+
+
+def test_a_plain_confirmation_is_no_scenario() -> None:
+    reply = ResetReply(seq=1, ok=True, episode=1, message="home, scene ignored")
+    assert scenario_of(reply) == {}
+    doc = {"task": "pick", "seed": 3, "seen": False, "in_gripper": None, "target": "red block"}
+    assert scenario_of(ResetReply(seq=1, ok=True, episode=1, message=json.dumps(doc))) == doc
+
+
+def test_an_unknown_task_is_one_line() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "civil.runtime.cli", "--robot", "sim", "--task", "foo"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in r.stderr and "refused" in last and "'foo'" in last, r.stderr
