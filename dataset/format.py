@@ -213,14 +213,16 @@ def _atomic_h5(path: Path) -> tuple[Path, Path]:
 
 
 class DatasetLock:
-    """One writer at a time on a dataset: ``<out>.lock``, flock'ed while held, holding the
-    writer's pid, and removed on release. A second writer is refused at once
+    """One writer at a time on a dataset: ``<out>.writer.lock``, flock'ed while held,
+    holding the writer's pid, and removed on release. A second writer is refused at once
     (``DatasetBusy``), never made to wait. A writer killed mid-way leaves the file but not
-    the lock (the kernel drops it with the process), and the next writer takes it."""
+    the lock (the kernel drops it with the process), and the next writer takes it. (A
+    caller may serialise its collections with a lock of its own, as bench/reproduce.py
+    does on ``<out>.lock``: another name, so the two never meet.)"""
 
     def __init__(self, dataset: Path) -> None:
         self.dataset = Path(dataset)
-        self.path = self.dataset.with_name(self.dataset.name + ".lock")
+        self.path = self.dataset.with_name(self.dataset.name + ".writer.lock")
         self._fh: Any = None
 
     @property

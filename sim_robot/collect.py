@@ -21,9 +21,9 @@ moment before stopping the recording. Stack's success is the release itself: end
 a demonstration holds one frame of the gripper opening, too few for a policy to learn when
 to let go.
 
-One collector at a time writes a file: it holds the dataset's lock (``<out>.lock``) from
-before it reads what an appended file holds until the file is consolidated, and a second
-``civil-collect`` on the same ``--out`` is refused with one line.
+One collector at a time writes a file: it holds the dataset's lock
+(``<out>.writer.lock``) from before it reads what an appended file holds until the file is
+consolidated, and a second ``civil-collect`` on the same ``--out`` is refused with one line.
 
 Play episodes put the task's objects in new places (drawn from the test distribution, with
 seeds no evaluation uses) and record observations, markers and masks, but no actions.

@@ -344,7 +344,7 @@ def test_a_second_writer_is_refused_while_another_process_writes(tmp_path: Path)
     finally:
         if holder.poll() is None:
             holder.kill()
-    assert not (tmp_path / "d.hdf5.lock").exists() and check(out) == []
+    assert not (tmp_path / "d.hdf5.writer.lock").exists() and check(out) == []
     with Dataset(out) as ds:
         assert [len(ds.episode(n)) for n in ds.names()] == [5, 5, 6]
     killed = subprocess.Popen(
@@ -357,11 +357,11 @@ def test_a_second_writer_is_refused_while_another_process_writes(tmp_path: Path)
     assert killed.stdout.readline() == "holding\n"
     killed.kill()
     killed.wait()
-    assert (tmp_path / "d.hdf5.lock").exists()  # left behind, but no longer locked
+    assert (tmp_path / "d.hdf5.writer.lock").exists()  # left behind, but no longer locked
     w = DatasetWriter(out, meta(), append=True)
     assert w.counts == (4, 0)
     w.consolidate()
-    assert not (tmp_path / "d.hdf5.lock").exists()
+    assert not (tmp_path / "d.hdf5.writer.lock").exists()
     with pytest.raises(ValueError, match="closed"):
         w.add(episode(5, 7))
 
@@ -371,5 +371,5 @@ def test_a_writer_refused_for_its_metadata_leaves_the_lock_free(tmp_path: Path) 
     other = DatasetMeta(**{**meta().__dict__, "task": "stack"})
     with pytest.raises(DatasetError, match="task"):
         DatasetWriter(out, other, append=True)
-    assert not (tmp_path / "d.hdf5.lock").exists()
+    assert not (tmp_path / "d.hdf5.writer.lock").exists()
     DatasetWriter(out, meta(), append=True).consolidate()

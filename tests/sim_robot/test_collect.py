@@ -209,6 +209,7 @@ def test_a_second_collector_on_one_file_is_refused_while_the_first_writes(
     """Two real civil-collect processes on one file: the second is refused with one line
     (before it loads any model), the first holds the lock until its file is finished,
     and its episodes are all there."""
+    import fcntl
     import os
     import subprocess
     import sys
@@ -217,13 +218,16 @@ def test_a_second_collector_on_one_file_is_refused_while_the_first_writes(
     from civil.dataset.format import Dataset, check
 
     out = tmp_path / "pick.hdf5"
-    lock = tmp_path / "pick.hdf5.lock"
+    lock = tmp_path / "pick.hdf5.writer.lock"
 
     def civil_collect(*extra: str) -> list[str]:
         return [sys.executable, "-m", "civil.sim_robot.collect", "--task", "pick", "--out",
                 str(out), "--episodes", "1", "--no-progress", *extra]  # fmt: skip
 
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    # bench/reproduce.py holds a lock of its own on <out>.lock around civil-collect
+    outer = (tmp_path / "pick.hdf5.lock").open("a")
+    fcntl.flock(outer, fcntl.LOCK_EX)
     first = subprocess.Popen(
         civil_collect(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
     )
@@ -249,6 +253,7 @@ def test_a_second_collector_on_one_file_is_refused_while_the_first_writes(
     finally:
         if first.poll() is None:
             first.kill()
+        outer.close()
     assert not lock.exists() and check(out) == []
     with Dataset(out) as ds:
         assert len(ds.names()) == 1
