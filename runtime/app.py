@@ -80,9 +80,16 @@ class RunSettings:
 
 
 # Safety stops that say the machine fell behind (a stale camera or joint state, missed
-# deadlines), not that the policy or the robot did something wrong: on a loaded machine
+# deadlines, late actions or commands), not that the policy or the robot did something wrong: on a loaded machine
 # they come and go. A driver that is gone, a signal or a NaN from the model end the run.
-RETRIABLE = ("stale_state", "stale_camera", "deadline_misses")
+RETRIABLE = (
+    "stale_state",
+    "stale_camera",
+    "deadline_misses",
+    "stale_action",  # a policy tick that took more than a few periods
+    "command_gap",  # the controller thread sent nothing for longer than the ttl
+    "driver_watchdog",  # the driver heard nothing for longer than the ttl
+)
 
 
 def _target_xy(scenario: dict[str, Any]) -> list[float] | None:
@@ -109,6 +116,9 @@ class Summary:
     successes: int = 0
     steps: int = 0
     deadline_misses: int = 0
+    commands_sent: int = 0
+    command_gaps: int = 0  # gaps between commands longer than their ttl (see docs/protocol.md)
+    command_gap_ms_max: float | None = None
     telemetry_dropped: int = 0
     stopped_by: str | None = None
     stop_detail: str = ""
@@ -139,6 +149,9 @@ class Summary:
             "policy_tick_ms_p99": pct(self.tick_ms, 99),
             "loop_jitter_ms_p99": pct(self.jitter_ms, 99),
             "deadline_misses": self.deadline_misses,
+            "commands_sent": self.commands_sent,
+            "command_gaps": self.command_gaps,
+            "command_gap_ms_max": self.command_gap_ms_max,
             "telemetry_dropped": self.telemetry_dropped,
             "stopped_by": self.stopped_by,
             "retried": len(self.retried),
@@ -434,6 +447,9 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
     finally:
         if controller is not None:
             controller.close()
+            summary.commands_sent = controller.stats.commands
+            summary.command_gaps = controller.stats.command_gaps
+            summary.command_gap_ms_max = controller.stats.max_command_gap_s * 1e3
         for cam in cameras.values():
             cam.close()
         if telemetry is not None:

@@ -69,6 +69,20 @@ class ControllerStats:
     commands: int = 0
     late_cycles: int = 0
     max_cycle_late_s: float = 0.0
+    # Gaps between two commands longer than the ttl, when the driver's watchdog may
+    # already have stopped the arm; silent() stretches (resets) do not count.
+    command_gaps: int = 0
+    max_command_gap_s: float = 0.0
+    put_errors: int = 0  # commands Zenoh refused to send
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Why the controller thread itself stopped following the policy (the loop turns it
+    into a safety stop): ``reason`` is the summary's ``stopped_by``."""
+
+    reason: str
+    detail: str
 
 
 class ArmController:
@@ -94,6 +108,11 @@ class ArmController:
         self._at_rest.set()
         self._thread: threading.Thread | None = None
         self.stats = ControllerStats()
+        # The episode the policy drives: (action timeout s, monotonic end time), or None.
+        self._episode: tuple[float, float] | None = None
+        self._target_at = 0.0  # monotonic time of the last set_target
+        self._last_put: float | None = None  # monotonic time of the last command sent
+        self.fault: Fault | None = None
         self.record = record
         self.log: list[tuple[float, np.ndarray]] = []  # (time, commanded velocity), when recording
 
@@ -104,9 +123,29 @@ class ArmController:
         if dq.shape != (N_JOINTS,) or not np.all(np.isfinite(dq)):
             raise ValueError(f"joint-velocity target must be {N_JOINTS} finite numbers, got {dq}")
         with self._lock:
+            if self.fault is not None or (
+                self._episode is not None and time.monotonic() >= self._episode[1]
+            ):
+                return  # stopping: the loop raises the fault, or the episode is over
             self._target = np.clip(dq, -self.config.limits.dq_max, self.config.limits.dq_max)
+            self._target_at = time.monotonic()
             self._gripper.update(float(gripper))
             self._at_rest.clear()
+
+    def begin_episode(self, action_timeout_s: float, ends_at: float) -> None:
+        """From now on the controller thread itself ramps the arm to rest when no
+        :meth:`set_target` came for ``action_timeout_s`` (a :class:`Fault`,
+        ``stale_action``) and once ``ends_at`` (monotonic s) has passed, whatever the
+        policy loop is doing; a command gap longer than the ttl is a fault too."""
+        with self._lock:
+            self._episode = (action_timeout_s, ends_at)
+            self._target_at = time.monotonic()
+            self.fault = None
+
+    def end_episode(self) -> None:
+        with self._lock:
+            self._episode = None
+            self._target = np.zeros(N_JOINTS)
 
     @property
     def target(self) -> np.ndarray:
@@ -143,6 +182,7 @@ class ArmController:
         finally:
             with self._lock:
                 self._silent = False
+                self._last_put = None  # a silence asked for is no gap
 
     # ------------------------------------------------------------ lifecycle
 
@@ -195,10 +235,16 @@ class ArmController:
                         dq=v,
                         gripper=1.0 if closed else 0.0,
                     )
-                    self._pub.put(cmd.encode())
+                    try:
+                        self._pub.put(cmd.encode())
+                    except zenoh.ZError:
+                        self.stats.put_errors += 1
                     self.stats.commands += 1
+                    self._note_gap(time.monotonic())
                     if self.record:
                         self.log.append((time.perf_counter(), v.copy()))
+                # After the gap check: a stall shows as the gap it made, not as an old action.
+                self._guard(time.monotonic())
             nxt += period
             delay = nxt - time.perf_counter()
             if delay > 0:
@@ -208,3 +254,36 @@ class ArmController:
                 self.stats.max_cycle_late_s = max(self.stats.max_cycle_late_s, -delay)
                 if delay < -0.1:
                     nxt = time.perf_counter()
+
+    def _guard(self, now: float) -> None:
+        """Under the lock, each cycle: zero the target when the episode's time is up or
+        the policy's last action is too old."""
+        if self._episode is None:
+            return
+        timeout, ends_at = self._episode
+        if now >= ends_at:
+            self._target = np.zeros(N_JOINTS)
+        elif self.fault is None and now - self._target_at > timeout:
+            self._target = np.zeros(N_JOINTS)
+            self.fault = Fault(
+                "stale_action",
+                f"no policy action for {(now - self._target_at) * 1e3:.0f} ms "
+                f"(limit {timeout * 1e3:.0f} ms)",
+            )
+
+    def _note_gap(self, now: float) -> None:
+        """Under the lock, after each command sent: a gap longer than the ttl is counted,
+        and during an episode it is a fault."""
+        if self._last_put is not None:
+            gap = now - self._last_put
+            self.stats.max_command_gap_s = max(self.stats.max_command_gap_s, gap)
+            if gap > self.config.ttl_s:
+                self.stats.command_gaps += 1
+                if self._episode is not None and self.fault is None:
+                    self._target = np.zeros(N_JOINTS)
+                    self.fault = Fault(
+                        "command_gap",
+                        f"{gap * 1e3:.0f} ms between two commands, longer than their "
+                        f"{self.config.ttl_s * 1e3:.0f} ms ttl",
+                    )
+        self._last_put = now

@@ -40,9 +40,12 @@ class LoopConfig:
     stale_periods: float = 5.0  # frames or states older than this many policy periods stop the arm
     miss_streak: int = 5  # this many missed deadlines in a row stop the arm
     ready_timeout_s: float = 10.0  # for the first state and frames of an episode
+    # The controller thread stops the arm when the policy set no target for this many
+    # policy periods (a tick that hangs), whatever the loop does.
+    action_timeout_periods: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("max_episode_s", "stale_periods", "ready_timeout_s"):
+        for name in ("max_episode_s", "stale_periods", "ready_timeout_s", "action_timeout_periods"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LoopConfig.{name} must be positive, got {getattr(self, name)}")
         if self.miss_streak < 1:
@@ -118,11 +121,20 @@ class PolicyLoop:
         if status.mode is DriverMode.FAULT:
             raise SafetyStop("driver_fault", f"the driver reports FAULT{error}")
         if status.mode in (DriverMode.STOPPING, DriverMode.STOPPED):
-            why = "its command watchdog tripped" if status.watchdog_tripped else "unasked"
+            if status.watchdog_tripped:
+                raise SafetyStop(
+                    "driver_watchdog",
+                    f"the driver's command watchdog stopped the arm ({status.mode.name}){error}",
+                )
             raise SafetyStop(
-                "driver_stopped", f"the driver stopped the arm ({why}: {status.mode.name}){error}"
+                "driver_stopped", f"the driver stopped the arm unasked ({status.mode.name}){error}"
             )
         return status
+
+    def _check_controller(self) -> None:
+        fault = self.controller.fault
+        if fault is not None:
+            raise SafetyStop(fault.reason, fault.detail)
 
     def _state(self, now: float) -> JointState:
         state, received = self.states.get()
@@ -168,6 +180,16 @@ class PolicyLoop:
     def run_episode(self, episode: int) -> EpisodeOutcome:
         """One episode from the robot's reset: the controller starts as the reset left it
         (``app.reset_robot``: at rest, the gripper as the scenario set it)."""
+        self.controller.begin_episode(
+            self.config.action_timeout_periods * self.period,
+            time.monotonic() + self.config.max_episode_s,
+        )
+        try:
+            return self._episode(episode)
+        finally:
+            self.controller.end_episode()
+
+    def _episode(self, episode: int) -> EpisodeOutcome:
         self.policy.reset()
         last_seq = {"static": -1, "ego": -1}
         static_f: StaticFeatures | None = None
@@ -182,6 +204,7 @@ class PolicyLoop:
             now = time.monotonic()
             self.stats.jitter_ms.append(abs(now - scheduled) * 1e3)
             self._check_alive()
+            self._check_controller()
             # observe
             state = self._state(now)
             frames = {name: self._frame(name, now) for name in ("static", "ego")}
@@ -206,6 +229,7 @@ class PolicyLoop:
             t_pol = time.perf_counter()
             # Ruckig + publish happen on the controller thread from this target
             self.controller.set_target(action[:7], float(action[7]))
+            self._check_controller()
             t_pub = time.perf_counter()
             steps += 1
             self.stats.steps += 1

@@ -23,6 +23,11 @@ import numpy as np
 from civil.common.digest import sha256_file
 
 MODEL_FORMAT = 1
+# The policy rates the runtime runs (Hz): below, one action would drive the arm for more
+# than half a second and stale frames would go unnoticed as long; above, a tick would
+# leave the command stream (250 Hz) too few cycles to follow it.
+MIN_POLICY_RATE_HZ = 2.0
+MAX_POLICY_RATE_HZ = 50.0
 META_FILE = "civil_model.json"
 ROLES = ("static_encoder", "ego_encoder", "policy")
 _DTYPES = {"uint8": np.uint8, "float32": np.float32}
@@ -157,8 +162,16 @@ def read_meta(directory: Path) -> ModelMeta:
         for key in ("policy_rate_hz", "history", "cameras", "marker_dim", "method", "task"):
             if key not in common:
                 raise ModelDirError(f"{path}: metadata lacks {key!r}")
-        if not float(common["policy_rate_hz"]) > 0:
-            raise ModelDirError(f"{path}: policy_rate_hz must be positive")
+        rate = common["policy_rate_hz"]
+        if not (
+            isinstance(rate, int | float)
+            and not isinstance(rate, bool)
+            and MIN_POLICY_RATE_HZ <= rate <= MAX_POLICY_RATE_HZ
+        ):
+            raise ModelDirError(
+                f"{path}: policy_rate_hz must be a number from {MIN_POLICY_RATE_HZ:g} to "
+                f"{MAX_POLICY_RATE_HZ:g} Hz, got {rate!r}"
+            )
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ModelDirError(f"{path}: not valid JSON ({exc})") from None
     except (KeyError, TypeError, ValueError) as exc:

@@ -4,15 +4,24 @@ a small conforming driver (``minidriver.py``) or civil-sim over Zenoh on loopbac
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import signal
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
+import numpy as np
 import pytest
 
-from civil.runtime.app import scenario_of
-from civil.runtime.protocol import DriverMode, ResetReply, ResetRequest
+from civil.runtime.app import SHIPPED_MODEL, scenario_of
+from civil.runtime.controller import ArmController
+from civil.runtime.limits import FRANKA
+from civil.runtime.model_dir import META_FILE, ModelDirError, verify
+from civil.runtime.protocol import DriverMode, JointState, ResetReply, ResetRequest
+from civil.runtime.transport import Latest, open_client_session
 from tests.runtime.minidriver import MiniDriver
 
 pytestmark = pytest.mark.realtime
@@ -129,3 +138,113 @@ def test_an_unknown_task_is_one_line() -> None:
     assert r.returncode == 2, r.stderr[-2000:]
     last = r.stderr.strip().splitlines()[-1]
     assert "Traceback" not in r.stderr and "refused" in last and "'foo'" in last, r.stderr
+
+
+def _model_with(tmp_path: Path, name: str, edit) -> Path:
+    """The shipped model with its metadata JSON edited (the ONNX files unchanged)."""
+    out = tmp_path / name
+    shutil.copytree(SHIPPED_MODEL, out)
+    doc = json.loads((out / META_FILE).read_text())
+    edit(doc)
+    (out / META_FILE).write_text(json.dumps(doc))
+    return out
+
+
+@pytest.mark.parametrize("rate", [0.01, 1.0, 1000.0, float("inf"), "10"])
+def test_a_policy_rate_outside_the_documented_range_is_refused(tmp_path: Path, rate) -> None:
+    model = _model_with(tmp_path, "m", lambda d: d["common"].__setitem__("policy_rate_hz", rate))
+    with pytest.raises(ModelDirError, match="policy_rate_hz must be a number from 2 to 50 Hz"):
+        verify(model)
+
+
+def test_civil_run_refuses_a_slow_model_in_one_line(tmp_path: Path) -> None:
+    model = _model_with(tmp_path, "m", lambda d: d["common"].__setitem__("policy_rate_hz", 0.01))
+    r = subprocess.run(
+        [sys.executable, "-m", "civil.runtime.cli", "--robot", "sim", "--model", str(model)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "policy_rate_hz" in r.stderr
+
+
+def _controller(d: MiniDriver):
+    session = open_client_session(d.settings)
+    states = Latest(session, d.keys.state, JointState.decode)
+    assert states.wait(10.0) is not None
+    controller = ArmController(session, d.keys, states, record=True)
+    controller.start()
+    return session, controller
+
+
+def _assert_ramped_to_rest(controller: ArmController) -> None:
+    v = np.array([v for _, v in controller.log])
+    acc = np.diff(v, axis=0) * controller.config.rate_hz
+    assert np.all(np.abs(acc) <= FRANKA.ddq_max * (1 + 1e-6) + 1e-6), np.abs(acc).max(axis=0)
+    assert np.allclose(v[-1], 0.0, atol=1e-4)
+
+
+def test_the_controller_stops_the_arm_when_no_fresh_action_comes() -> None:
+    """A policy tick that hangs (a 0.01 Hz model's was 28 s): the controller thread stops
+    the arm after the action timeout by itself, and says why."""
+    d = MiniDriver("stale-action")
+    session, controller = _controller(d)
+    try:
+        controller.begin_episode(action_timeout_s=0.3, ends_at=time.monotonic() + 60.0)
+        dq = np.zeros(7)
+        dq[0] = 0.5
+        controller.set_target(dq, 0.0)
+        time.sleep(0.15)
+        assert controller.fault is None and controller.velocity[0] > 0.4
+        time.sleep(0.6)
+        assert controller.fault is not None and controller.fault.reason == "stale_action"
+        _assert_ramped_to_rest(controller)
+        controller.set_target(dq, 0.0)  # a late action does not restart the arm
+        time.sleep(0.1)
+        assert np.allclose(controller.velocity, 0.0, atol=1e-4)
+    finally:
+        controller.close()
+        session.close()
+        d.close()
+
+
+def test_the_controller_stops_the_arm_when_the_episode_time_is_up() -> None:
+    d = MiniDriver("time-up")
+    session, controller = _controller(d)
+    try:
+        controller.begin_episode(action_timeout_s=5.0, ends_at=time.monotonic() + 0.4)
+        dq = np.zeros(7)
+        dq[1] = 0.5
+        end = time.monotonic() + 1.2
+        while time.monotonic() < end:  # a policy that keeps acting past the episode's end
+            controller.set_target(dq, 0.0)
+            time.sleep(0.05)
+        assert controller.fault is None
+        _assert_ramped_to_rest(controller)
+    finally:
+        controller.close()
+        session.close()
+        d.close()
+
+
+def test_a_command_gap_longer_than_the_ttl_ends_the_run() -> None:
+    """The runtime frozen for 0.2 s (stale limits are 0.5 s and the action timeout 0.3 s,
+    so only the gap tells): a safety stop, counted in the summary."""
+    d = MiniDriver("gap")
+    try:
+        proc = civil_run_attached(d, "--episodes", "3")
+
+        def freeze() -> None:
+            os.kill(proc.pid, signal.SIGSTOP)
+            time.sleep(0.2)
+            os.kill(proc.pid, signal.SIGCONT)
+
+        when_commanding(d, 250, freeze)
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 1, err[-2000:]
+        s = last_json(out)
+        assert s["stopped_by"] == "command_gap", s
+        assert s["command_gaps"] >= 1 and s["command_gap_ms_max"] >= 150.0, s
+        assert s["commands_sent"] > 250
+    finally:
+        d.close()
