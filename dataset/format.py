@@ -453,7 +453,11 @@ class Dataset:
         if "data" not in self._f:
             self._f.close()
             raise DatasetError(f"{self.path}: no /data group; not a civil dataset")
-        self.meta = DatasetMeta.from_attrs(self._f["data"].attrs, str(self.path))
+        try:
+            self.meta = DatasetMeta.from_attrs(self._top("data").attrs, str(self.path))
+        except DatasetError:
+            self._f.close()
+            raise
 
     def __enter__(self) -> Dataset:
         return self
@@ -464,9 +468,18 @@ class Dataset:
     def close(self) -> None:
         self._f.close()
 
+    def _top(self, name: str) -> h5py.Group:
+        """``/data`` or ``/play``; one that is a link to nowhere is a DatasetError."""
+        try:
+            return self._f[name]
+        except (KeyError, OSError) as exc:
+            raise DatasetError(f"{self.path}: /{name} unreadable ({_first(exc)})") from None
+
     def names(self, play: bool = False) -> list[str]:
-        group = self._f.get("play" if play else "data", {})
-        return sorted(group, key=_episode_number)
+        top = "play" if play else "data"
+        if top not in self._f:
+            return []
+        return sorted(self._top(top), key=_episode_number)
 
     def group(self, name: str, play: bool = False) -> h5py.Group:
         return self._f[f"{'play' if play else 'data'}/{name}"]
@@ -575,10 +588,17 @@ def check(path: Path) -> list[str]:
     with ds:
         shapes = expected_shapes(ds.meta)
         limits = bounds(ds.meta)
-        if not ds.names():
+        names = {}
+        for play in (False, True):
+            try:
+                names[play] = ds.names(play)
+            except DatasetError as exc:
+                problems.append(str(exc))
+                names[play] = []
+        if not names[False] and not problems:
             problems.append(f"{path}: no demonstrations in /data")
         for play in (False, True):
-            for name in ds.names(play):
+            for name in names[play]:
                 where = f"{'play' if play else 'data'}/{name}"
                 try:
                     g = ds.group(name, play)

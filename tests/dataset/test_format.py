@@ -289,19 +289,34 @@ def test_bad_prompts_and_a_dangling_external_link_are_one_line_in_info_and_check
             text=True,
         )
 
+    good = _finished(tmp_path / "ok.hdf5", 5)
     prompts = _finished(tmp_path / "p.hdf5", 5)
     with h5py.File(prompts, "a") as f:
         f["data/demo_0"].attrs["prompts"] = "{not json"
     linked = _finished(tmp_path / "x.hdf5", 5)
     with h5py.File(linked, "a") as f:
         f["data/demo_1"] = h5py.ExternalLink("nowhere.h5", "/data/demo_0")
-    for path, what in ((prompts, "prompts is not a JSON list"), (linked, "unreadable")):
+    no_data = tmp_path / "no_data.hdf5"  # the whole of /data, or of /play, linked to nowhere
+    with h5py.File(no_data, "w") as f:
+        f["data"] = h5py.ExternalLink("nowhere.h5", "/data")
+    no_play = tmp_path / "no_play.hdf5"
+    with h5py.File(no_play, "w") as f:
+        f["data"] = h5py.ExternalLink(str(good), "/data")
+        f["play"] = h5py.ExternalLink("nowhere.h5", "/play")
+    for path, what in (
+        (prompts, "prompts is not a JSON list"),
+        (linked, "unreadable"),
+        (no_data, "/data unreadable"),
+        (no_play, "/play unreadable"),
+    ):
         r = info_cli(path)
         assert r.returncode == 2 and r.stdout == "", r.stderr
         assert r.stderr.count("\n") == 1 and what in r.stderr, r.stderr
     assert check(prompts) == ["data/demo_0: prompts is not a JSON list of strings ('{not json')"]
     assert len(check(linked)) == 1 and "data/demo_1: unreadable" in check(linked)[0]
-    assert info_cli(_finished(tmp_path / "ok.hdf5", 5)).returncode == 0
+    assert len(check(no_data)) == 1 and "/data unreadable" in check(no_data)[0]
+    assert any(p.startswith(f"{no_play}: /play unreadable") for p in check(no_play))
+    assert info_cli(good).returncode == 0
 
 
 HOLDER_SCRIPT = textwrap.dedent(
