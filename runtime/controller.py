@@ -223,6 +223,8 @@ class ArmController:
                     if state is None
                     else self._tracker.step(target, state.q).velocity
                 )
+                if state is not None and self._tracker.outside.any():
+                    self._past_limit(state.q)
                 if not np.any(target) and np.all(np.abs(v) < self.config.rest_velocity):
                     self._at_rest.set()
                 # Published under the lock, so that none goes out once silent() is entered.
@@ -287,3 +289,16 @@ class ArmController:
                         f"{self.config.ttl_s * 1e3:.0f} ms ttl",
                     )
         self._last_put = now
+
+    def _past_limit(self, q: np.ndarray) -> None:
+        """Under the lock: a joint is past its position limit. The tracker brakes it under
+        the limits; the target goes to zero and, during an episode, it is a fault."""
+        self._target = np.zeros(N_JOINTS)
+        if self._episode is None or self.fault is not None:
+            return
+        lim = self.config.limits
+        j = int(np.flatnonzero(self._tracker.outside)[0])
+        side, bound = ("upper", lim.q_max[j]) if q[j] > lim.q_max[j] else ("lower", lim.q_min[j])
+        self.fault = Fault(
+            "joint_limit", f"joint {j + 1} at {q[j]:.4f} rad is past its {side} limit {bound} rad"
+        )

@@ -66,6 +66,7 @@ class VelocityTracker:
         self._inp.target_velocity = v.tolist()
         self.velocity = v
         self.acceleration = a
+        self.outside = np.zeros(N_JOINTS, dtype=bool)  # joints past a position limit
 
     def step(self, target: np.ndarray, q: np.ndarray) -> TrackerStep:
         """One cycle toward ``target`` (rad/s) for an arm at ``q`` (rad)."""
@@ -80,8 +81,13 @@ class VelocityTracker:
             raise RuntimeError(f"Ruckig failed with {result}")
         self._out.pass_to_input(self._inp)
         v = np.asarray(self._out.new_velocity)
-        # Never cross a limit, whatever the profile would do.
+        # Never cross a limit, whatever the profile would do. A joint already past one
+        # (pushed there, or reported there) cannot be kept inside: clipping it would stop
+        # it in one cycle, far beyond the acceleration limit; the target above brakes it
+        # under the limits instead, and the caller stops (see ``outside``).
+        self.outside = (q > self.limits.q_max) | (q < self.limits.q_min)
         clipped = position_safe_velocity(q, v, self.dt, self.limits, 0.0)
+        clipped[self.outside] = v[self.outside]
         if not np.array_equal(clipped, v):
             self._inp.current_velocity = clipped.tolist()
             v = clipped

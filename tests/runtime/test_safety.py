@@ -248,3 +248,45 @@ def test_a_command_gap_longer_than_the_ttl_ends_the_run() -> None:
         assert s["commands_sent"] > 250
     finally:
         d.close()
+
+
+def test_a_joint_past_its_limit_brakes_within_the_limits_and_stops_the_episode() -> None:
+    """Joint 1 moving at 1 rad/s is reported past its upper limit (pushed by contact, or a
+    sensor): the commands decelerate under the acceleration limit instead of cutting to
+    zero in one cycle, and the controller says why it stopped."""
+    d = MiniDriver("pastlimit")
+    session, controller = _controller(d)
+    try:
+        controller.begin_episode(action_timeout_s=5.0, ends_at=time.monotonic() + 60.0)
+        dq = np.zeros(7)
+        dq[0] = 1.0
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            controller.set_target(dq, 0.0)
+            time.sleep(0.02)
+        assert controller.velocity[0] == pytest.approx(1.0, abs=1e-3)
+        d.push_joint(0, FRANKA.q_max[0] + 0.01)
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:  # the policy keeps asking
+            controller.set_target(dq, 0.0)
+            time.sleep(0.02)
+        assert controller.fault is not None and controller.fault.reason == "joint_limit"
+        assert "joint 1" in controller.fault.detail and "upper limit" in controller.fault.detail
+        _assert_ramped_to_rest(controller)
+    finally:
+        controller.close()
+        session.close()
+        d.close()
+
+
+def test_civil_run_stops_with_joint_limit_when_a_joint_is_past_it() -> None:
+    d = MiniDriver("pastlimit-run")
+    try:
+        proc = civil_run_attached(d, "--episodes", "3")
+        when_commanding(d, 100, lambda: d.push_joint(3, FRANKA.q_max[3] + 0.02))
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 1, err[-2000:]
+        assert last_json(out)["stopped_by"] == "joint_limit"
+        assert "joint 4" in err and "past its upper limit" in err
+    finally:
+        d.close()
