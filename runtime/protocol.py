@@ -199,6 +199,13 @@ def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a number JSON allows")
 
 
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text[:20]} is too large for a double")
+    return value
+
+
 def parse_document(text: str, what: str) -> Any:
     """Parse a JSON document of the protocol (a reset request's scene, a reset reply's
     scenario) within :data:`MAX_DOCUMENT_BYTES` and :data:`MAX_DOCUMENT_DEPTH`.
@@ -210,7 +217,7 @@ def parse_document(text: str, what: str) -> Any:
     if size > MAX_DOCUMENT_BYTES:
         raise ProtocolError(f"{what} is {size} bytes, at most {MAX_DOCUMENT_BYTES} allowed")
     try:
-        doc = json.loads(text, parse_constant=_no_constant)
+        doc = json.loads(text, parse_constant=_no_constant, parse_float=_finite_float)
     except RecursionError:
         raise ProtocolError(f"{what} nests deeper than {MAX_DOCUMENT_DEPTH}") from None
     except ValueError as exc:

@@ -12,7 +12,6 @@ Threads and processes, and who owns what:
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import queue
@@ -36,6 +35,7 @@ from civil.runtime.protocol import (
     ProtocolError,
     ResetReply,
     ResetRequest,
+    parse_document,
 )
 from civil.runtime.smoothing import VelocityTracker
 from civil.runtime.transport import Latest, ZenohSettings, open_listening_session
@@ -393,8 +393,11 @@ class SimDriver:
             raw = query.payload.to_bytes() if query.payload is not None else b""
             request = ResetRequest.decode(raw)
             seq = request.seq
-            scene, scenario = _parse_reset(request.scene)
-        except (ProtocolError, SceneError, ScenarioError) as exc:
+            scene, scenario = parse_reset(request.scene)
+        except Exception as exc:  # every bad request gets its error reply
+            if not isinstance(exc, ProtocolError | SceneError | ScenarioError):
+                log.warning("reset request refused: %s: %s", type(exc).__name__, exc)
+                exc = SceneError(f"bad reset document ({type(exc).__name__}: {exc})")
             query.reply(
                 query.key_expr,
                 ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode(),
@@ -456,28 +459,46 @@ class SimDriver:
                 next_frame = time.monotonic()
 
 
-def _parse_reset(text: str) -> tuple[Scene, Scenario | None]:
+MAX_SCENE_OBJECTS = 64  # objects in one reset document's scene
+MAX_SEED = 2**32 - 1
+
+
+def parse_reset(text: str) -> tuple[Scene, Scenario | None]:
     """A reset request's document: empty (the default scene), a scene, a task scenario, or
-    ``{"sample": {"task", "split", "seed"}}`` for the driver to draw a scenario itself."""
+    ``{"sample": {"task", "split", "seed"}}`` for the driver to draw a scenario itself.
+
+    Anything else raises :class:`ProtocolError`, :class:`SceneError` or
+    :class:`ScenarioError`, in time linear in the document's size: it is bounded
+    (:func:`parse_document`: size and depth; at most :data:`MAX_SCENE_OBJECTS` objects)
+    before any of it is interpreted.
+    """
     if not text:
         return default_scene(), None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"reset document is not valid JSON: {exc}") from None
-    if isinstance(doc, dict) and set(doc) == {"sample"}:
+    doc = parse_document(text, "reset document")
+    if not isinstance(doc, dict):
+        raise SceneError("a reset document must be a JSON object")
+    scene = doc.get("scene") if "task" in doc else doc
+    objects = scene.get("objects") if isinstance(scene, dict) else None
+    if isinstance(objects, list) and len(objects) > MAX_SCENE_OBJECTS:
+        raise SceneError(f"a scene holds at most {MAX_SCENE_OBJECTS} objects, got {len(objects)}")
+    if set(doc) == {"sample"}:
         spec = doc["sample"]
         if (
             not isinstance(spec, dict)
             or set(spec) != {"task", "split", "seed"}
+            or not isinstance(spec["task"], str)
+            or not isinstance(spec["split"], str)
             or not isinstance(spec["seed"], int)
+            or isinstance(spec["seed"], bool)
+            or not 0 <= spec["seed"] <= MAX_SEED
         ):
             raise ScenarioError(
-                'a sample request is {"sample": {"task": T, "split": S, "seed": N}}'
+                'a sample request is {"sample": {"task": T, "split": S, "seed": N}}, '
+                f"with 0 <= N <= {MAX_SEED}"
             )
         scenario = sample_scenario(spec["task"], spec["split"], spec["seed"])
         return scenario.scene, scenario
-    if isinstance(doc, dict) and "task" in doc:
+    if "task" in doc:
         scenario = Scenario.from_dict(doc)
         return scenario.scene, scenario
     return Scene.from_dict(doc), None

@@ -203,3 +203,27 @@ def test_keys_live_under_the_robot_namespace() -> None:
     assert k.camera("static") == "civil/panda1/camera/static"
     with pytest.raises(ValueError, match="robot"):
         P.Keys("a/b")
+
+
+@settings(max_examples=500)
+@given(st.one_of(st.text(max_size=300), st.binary(max_size=300).map(lambda b: b.decode("latin-1"))))
+def test_random_documents_never_crash_the_document_parser(text: str) -> None:
+    """The reset documents' parser (a request's scene, a reply's scenario) raises only
+    ProtocolError, and what it returns is within the documented depth."""
+    try:
+        doc = P.parse_document(text, "document")
+    except P.ProtocolError:
+        return
+    assert P._depth(doc) <= P.MAX_DOCUMENT_DEPTH
+
+
+def test_oversized_or_deep_documents_are_refused() -> None:
+    with pytest.raises(P.ProtocolError, match="bytes"):
+        P.parse_document(" " * (P.MAX_DOCUMENT_BYTES + 1), "scene")
+    with pytest.raises(P.ProtocolError, match="nests"):
+        P.parse_document("[" * 17 + "]" * 17, "scene")
+    with pytest.raises(P.ProtocolError, match="nests"):
+        P.parse_document("[" * 50_000, "scene")
+    with pytest.raises(P.ProtocolError, match="not valid JSON"):
+        P.parse_document('{"x": NaN}', "scene")
+    assert P.parse_document("[" * 16 + "]" * 16, "scene") is not None

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from civil.runtime.limits import FRANKA
 from civil.runtime.protocol import (
@@ -17,9 +20,12 @@ from civil.runtime.protocol import (
     DriverStatus,
     JointState,
     JointVelocityCommand,
+    ProtocolError,
 )
 from civil.runtime.transport import Latest
-from civil.sim_robot.scene import ObjectSpec, Scene
+from civil.sim_robot.driver import parse_reset
+from civil.sim_robot.scene import ObjectSpec, Scene, SceneError
+from civil.sim_robot.tasks import ScenarioError
 from tests.conftest import DriverProcess, reset, start_driver
 
 # The simulated Franka renders its cameras and the runtime keeps its policy rate in real
@@ -282,3 +288,69 @@ def test_a_huge_ttl_is_clamped_to_the_protocol_maximum(driver: DriverProcess, se
     assert abs(moving[-1].q[0] - moving[0].q[0]) < 0.3 * (MAX_TTL_S + 0.2)
     last = status.items[-1]
     assert last.mode is DriverMode.STOPPED and last.watchdog_tripped
+
+
+@pytest.mark.parametrize(
+    ("doc", "said"),
+    [
+        ('{"sample": {"task": "pick", "split": "test", "seed": -1}}', "0 <= N"),
+        ('{"sample": {"task": "pick", "split": "test", "seed": true}}', "0 <= N"),
+        ('{"sample": {"task": 3, "split": "test", "seed": 1}}', "sample request"),
+        ("[" * 100_000 + "]" * 100_000, "bytes"),
+        ("[" * 30_000, "nests"),
+        ('{"objects": ' + "[" * 20 + "]" * 20 + "}", "nests"),
+        ("[1, 2]", "JSON object"),
+        ('{"format": 1, "name": "x", "objects": [1e999]}', "too large for a double"),
+        ('{"format": 1, "name": "x", "objects": [7]}', "object 0"),
+    ],
+)
+def test_every_bad_reset_request_gets_an_error_reply(
+    driver: DriverProcess, session, doc: str, said: str
+) -> None:
+    reply = reset(session, driver.keys, doc, seq=5)
+    assert not reply.ok and reply.seq == 5 and said in reply.message, reply.message
+    assert driver.proc.poll() is None
+
+
+def test_a_reset_with_20k_objects_is_refused_at_once(driver: DriverProcess, session) -> None:
+    objects = [
+        {"name": f"b{i}", "shape": "box", "size": [0.05] * 3, "position": [0.5, 0.0, 0.025]}
+        for i in range(20_000)
+    ]
+    doc = json.dumps({"format": 1, "name": "many", "objects": objects})
+    t0 = time.monotonic()
+    reply = reset(session, driver.keys, doc, seq=6)
+    assert not reply.ok and "bytes" in reply.message
+    doc = json.dumps({"format": 1, "name": "many", "objects": objects[:65]})
+    reply = reset(session, driver.keys, doc, seq=7)
+    assert not reply.ok and "at most 64 objects" in reply.message
+    assert time.monotonic() - t0 < 2.0
+    assert reset(session, driver.keys, seq=8).ok  # and it still serves good ones
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.one_of(
+        st.text(max_size=300),
+        st.recursive(
+            st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+            lambda inner: (
+                st.lists(inner, max_size=4)
+                | st.dictionaries(
+                    st.sampled_from(
+                        ["sample", "task", "split", "seed", "scene", "objects", "name", "shape"]
+                    )
+                    | st.text(max_size=4),
+                    inner,
+                    max_size=4,
+                )
+            ),
+            max_leaves=30,
+        ).map(json.dumps),
+    )
+)
+def test_the_reset_parser_raises_only_its_named_errors(text: str) -> None:
+    """Beside the decoders' fuzz test (tests/runtime/test_protocol.py): any document is a
+    scene, a scenario, or one of three named errors, which the driver sends back."""
+    with contextlib.suppress(ProtocolError, SceneError, ScenarioError):
+        parse_reset(text)
