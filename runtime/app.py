@@ -77,6 +77,12 @@ class RunSettings:
     def __post_init__(self) -> None:
         if self.retries < 0:
             raise ValueError(f"retries must be >= 0, got {self.retries}")
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be at least 1, got {self.episodes}")
+        if not 0 <= self.seed <= 2**32 - 1 - self.episodes:
+            raise ValueError(f"--seed must be from 0 to 2^32 - 1 - episodes, got {self.seed}")
+        if self.threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {self.threads}")
 
 
 # Safety stops that say the machine fell behind (a stale camera or joint state, missed
@@ -301,6 +307,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
     """Run episodes; on any safety stop the arm is stopped and ``stopped_by`` says why."""
     stop = stop or threading.Event()
     summary = Summary()
+    settings.rerun.check()
     try:
         policy = PolicyRunner(settings.model, threads=settings.threads)
     except ModelDirError as exc:

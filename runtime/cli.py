@@ -2,6 +2,7 @@
 
     civil-run --robot sim [--model DIR] [--task pick] [--episodes N] [--seed S]
               [--split train|test] [--scenarios FILE] [--rerun spawn|serve|save:PATH|off]
+              [--rerun-bind ADDR]
               [--zenoh-config FILE] [--json] [--attach] [--camera static=0 --camera ego=2]
 
 ``--robot sim`` starts a civil-sim driver and stops it at the end; ``--attach`` (or any
@@ -12,6 +13,7 @@ finished, 1 after a safety stop (the arm was stopped first), 2 when it could not
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
@@ -43,6 +45,13 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", type=Path, help="a scenario file instead of --split/--seed")
     p.add_argument("--rerun", default="off", help="spawn | serve | save:PATH | off")
     p.add_argument(
+        "--rerun-bind",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="address --rerun serve listens on (default: this computer only; 0.0.0.0 "
+        "exposes the robot's state and images, unauthenticated, to the network)",
+    )
+    p.add_argument(
         "--zenoh-endpoint",
         help="where the driver listens (default: tcp/127.0.0.1:7447, or a free port for --robot sim)",
     )
@@ -69,7 +78,7 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
         seed=args.seed,
         split=args.split,
         scenarios=args.scenarios,
-        rerun=TelemetrySettings.parse(args.rerun),
+        rerun=dataclasses.replace(TelemetrySettings.parse(args.rerun), bind=args.rerun_bind),
         zenoh_endpoint=args.zenoh_endpoint,
         zenoh_config=args.zenoh_config,
         cameras=tuple(parse_camera(c) for c in args.camera),

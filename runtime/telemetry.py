@@ -4,9 +4,11 @@ The control loop hands small records to :class:`Telemetry` (``put`` never blocks
 thread of its own turns them into Rerun calls. When the queue is full, records are dropped
 and counted: a stalled viewer or a slow network costs telemetry, not control.
 
-Modes: ``spawn`` opens a viewer on this computer, ``serve`` starts a gRPC server a laptop
-can connect to (``rerun rerun+http://ROBOT:9876/proxy``), ``save:PATH`` writes a .rrd file,
-``off`` does nothing.
+Modes: ``spawn`` opens a viewer on this computer (refused without the viewer on PATH or
+without a display), ``serve`` starts a gRPC server on 127.0.0.1:9876 (another address
+only when asked for: ``--rerun-bind``; from a laptop, tunnel it:
+``ssh -L 9876:localhost:9876 ROBOT``, then ``rerun rerun+http://localhost:9876/proxy``),
+``save:PATH`` writes a .rrd file, ``off`` does nothing.
 """
 
 from __future__ import annotations
@@ -14,7 +16,10 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import logging
+import os
 import queue
+import shutil
+import sys
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +45,29 @@ class TelemetrySettings:
     mode: str = "off"  # spawn | serve | save | off
     path: Path | None = None  # for save
     grpc_port: int = 9876
+    # Where ``serve`` listens: this computer only, unless the user names another address
+    # (``--rerun-bind 0.0.0.0``): the stream carries the robot's state and camera images,
+    # and Rerun's server has no authentication.
+    bind: str = "127.0.0.1"
+
+    def check(self) -> None:
+        """Refuse, before anything starts, what cannot work here: ``spawn`` without the
+        viewer on PATH or without a display (the viewer would never connect, and the
+        recording would wait for it)."""
+        if self.mode != "spawn":
+            return
+        if shutil.which("rerun") is None:
+            raise TelemetryError(
+                "--rerun spawn needs the Rerun viewer `rerun` on PATH "
+                "(or use --rerun serve or --rerun save:PATH)"
+            )
+        if sys.platform.startswith("linux") and not (
+            os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        ):
+            raise TelemetryError(
+                "--rerun spawn needs a display (DISPLAY and WAYLAND_DISPLAY are unset); "
+                "use --rerun serve or --rerun save:PATH"
+            )
 
     @classmethod
     def parse(cls, text: str) -> TelemetrySettings:
@@ -108,9 +136,12 @@ class Telemetry:
         self._rr = rr
         self._rec = rr.RecordingStream(application)
         if settings.mode == "spawn":
+            settings.check()
             self._rec.spawn()
         elif settings.mode == "serve":
-            url = self._rec.serve_grpc(grpc_port=settings.grpc_port)
+            sink = rr.GrpcServerSink(bind_ip=settings.bind, port=settings.grpc_port)
+            self._rec.set_sinks(sink)
+            url = sink.uri() if callable(sink.uri) else sink.uri
             log.warning("Rerun: connect a viewer with `rerun %s`", url)
         else:
             assert settings.path is not None
@@ -137,7 +168,7 @@ class Telemetry:
         with contextlib.suppress(queue.Full):
             self._queue.put(None, timeout=timeout)
         self._thread.join(timeout)
-        self._rec.flush()
+        self._rec.flush(timeout_sec=timeout)  # a viewer that never connected must not hang us
         if self.settings.mode == "save":
             self._rec.disconnect()
 

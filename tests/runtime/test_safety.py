@@ -21,7 +21,8 @@ from civil.runtime.controller import ArmController
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import META_FILE, ModelDirError, verify
 from civil.runtime.protocol import DriverMode, JointState, ResetReply, ResetRequest
-from civil.runtime.transport import Latest, open_client_session
+from civil.runtime.telemetry import Telemetry, TelemetrySettings
+from civil.runtime.transport import Latest, free_endpoint, open_client_session
 from tests.runtime.minidriver import MiniDriver
 
 pytestmark = pytest.mark.realtime
@@ -290,3 +291,50 @@ def test_civil_run_stops_with_joint_limit_when_a_joint_is_past_it() -> None:
         assert "joint 4" in err and "past its upper limit" in err
     finally:
         d.close()
+
+
+def _civil_run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "civil.runtime.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "said"),
+    [
+        (("--episodes", "-1"), "--episodes must be at least 1"),
+        (("--episodes", "0"), "--episodes must be at least 1"),
+        (("--seed", "-3"), "--seed must be"),
+    ],
+)
+def test_bad_counts_are_one_line(args: tuple[str, ...], said: str) -> None:
+    r = _civil_run(*args)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and said in r.stderr, r.stderr
+
+
+def test_rerun_spawn_without_a_viewer_or_a_display_is_one_line(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    r = _civil_run("--rerun", "spawn", env={**env, "PATH": str(tmp_path)})
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "on PATH" in r.stderr, r.stderr
+    viewer = tmp_path / "rerun"
+    viewer.write_text("#!/bin/sh\nsleep 600\n")
+    viewer.chmod(0o755)
+    t0 = time.monotonic()
+    r = _civil_run("--rerun", "spawn", env={**env, "PATH": str(tmp_path)})
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "display" in r.stderr, r.stderr
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_rerun_serve_listens_on_this_computer_only() -> None:
+    port = int(free_endpoint().rsplit(":", 1)[1])
+    telemetry = Telemetry(TelemetrySettings(mode="serve", grpc_port=port), None, None)
+    try:
+        out = subprocess.run(["ss", "-ltnH"], capture_output=True, text=True).stdout
+        listening = [line.split()[3] for line in out.splitlines() if f":{port}" in line]
+        assert listening == [f"127.0.0.1:{port}"], listening
+    finally:
+        telemetry.close(timeout=2.0)
