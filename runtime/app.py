@@ -356,7 +356,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
             )
         for name, source in settings.cameras:
             cameras[name] = OpenCVCamera(name, source)
-        for name in ("static", "ego"):
+        for name in policy.meta.common["cameras"]:  # the model's cameras (model_dir.CAMERAS)
             cameras.setdefault(name, ZenohCamera(session, keys, name))
         static = policy.meta.camera("static")
         telemetry = Telemetry(

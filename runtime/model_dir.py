@@ -5,7 +5,8 @@
     <dir>/ego_encoder.onnx      uint8 (1, h, w, 3) hand image   -> ego
     <dir>/policy.onnx           state, explicit, static, ego windows (1, k+1, *) -> action (1, 8)
 
-Each ONNX file also carries the common metadata in its ``metadata_props`` (key
+A graph with ONNX external data lists each of its files under ``external_data`` (file name
+-> SHA-256); every file name is a plain name inside the directory. Each ONNX file also carries the common metadata in its ``metadata_props`` (key
 ``civil.meta``) and its role (``civil.role``). :func:`open_model_dir` checks all of it
 (files present and unaltered, metadata consistent, graph inputs and outputs as declared)
 before anything moves; the runtime never opens a pickle or a ``.pt``.
@@ -13,14 +14,16 @@ before anything moves; the runtime never opens a pickle or a ``.pt``.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
+import re
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from civil.common.digest import sha256_file
 
 MODEL_FORMAT = 1
 # The policy rates the runtime runs (Hz): below, one action would drive the arm for more
@@ -30,6 +33,7 @@ MIN_POLICY_RATE_HZ = 2.0
 MAX_POLICY_RATE_HZ = 50.0
 META_FILE = "civil_model.json"
 ROLES = ("static_encoder", "ego_encoder", "policy")
+CAMERAS = ("static", "ego")  # the cameras the model sees; their streams are named so
 _DTYPES = {"uint8": np.uint8, "float32": np.float32}
 _ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32"}
 
@@ -60,23 +64,32 @@ class GraphSpec:
     sha256: str
     inputs: tuple[TensorSpec, ...]
     outputs: tuple[TensorSpec, ...]
+    # ONNX external-data files the graph reads (plain names in the directory) -> SHA-256
+    external_data: tuple[tuple[str, str], ...] = ()
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> GraphSpec:
+        external = d.get("external_data", {})
+        if not isinstance(external, dict):
+            raise TypeError("external_data must map file names to SHA-256 digests")
         return cls(
             file=str(d["file"]),
             sha256=str(d["sha256"]),
             inputs=tuple(TensorSpec.from_json(x) for x in d["inputs"]),
             outputs=tuple(TensorSpec.from_json(x) for x in d["outputs"]),
+            external_data=tuple((str(k), str(v)) for k, v in sorted(external.items())),
         )
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "file": self.file,
             "sha256": self.sha256,
             "inputs": [t.to_json() for t in self.inputs],
             "outputs": [t.to_json() for t in self.outputs],
         }
+        if self.external_data:
+            out["external_data"] = dict(self.external_data)
+        return out
 
 
 @dataclass(frozen=True)
@@ -172,13 +185,122 @@ def read_meta(directory: Path) -> ModelMeta:
                 f"{path}: policy_rate_hz must be a number from {MIN_POLICY_RATE_HZ:g} to "
                 f"{MAX_POLICY_RATE_HZ:g} Hz, got {rate!r}"
             )
+        meta = ModelMeta(common=common, graphs=graphs)
+        _validate(meta, path)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ModelDirError(f"{path}: not valid JSON ({exc})") from None
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ModelDirError):
             raise
         raise ModelDirError(f"{path}: malformed metadata ({type(exc).__name__}: {exc})") from None
-    return ModelMeta(common=common, graphs=graphs)
+    return meta
+
+
+MAX_HISTORY = 16
+MAX_IMAGE_SIDE = 4096
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def _int(value: Any, lo: int, hi: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
+
+
+def _matrix(value: Any, n: int) -> bool:
+    return (
+        isinstance(value, list)
+        and len(value) == n
+        and all(
+            isinstance(row, list)
+            and len(row) == n
+            and all(isinstance(v, int | float) and math.isfinite(v) for v in row)
+            for row in value
+        )
+    )
+
+
+def _validate(meta: ModelMeta, path: Path) -> None:
+    """Every field the runtime uses, checked before anything starts."""
+    c = meta.common
+
+    def bad(what: str) -> ModelDirError:
+        return ModelDirError(f"{path}: {what}")
+
+    if not _int(c["history"], 0, MAX_HISTORY):
+        raise bad(f"history must be an integer from 0 to {MAX_HISTORY}, got {c['history']!r}")
+    if not (_int(c["marker_dim"], 0, 6 * 64) and c["marker_dim"] % 6 == 0):
+        raise bad(f"marker_dim must be a multiple of 6, got {c['marker_dim']!r}")
+    for key in ("method", "task"):
+        if not (isinstance(c[key], str) and c[key]):
+            raise bad(f"{key} must be a non-empty string, got {c[key]!r}")
+    marked = c.get("marked", [])
+    if not (isinstance(marked, list) and all(isinstance(m, str) for m in marked)):
+        raise bad(f"marked must be a list of object names, got {marked!r}")
+    _validate_cameras(meta, bad)
+    _validate_graphs(meta, bad)
+
+
+def _validate_cameras(meta: ModelMeta, bad: Any) -> None:
+    cams = meta.common["cameras"]
+    if not (isinstance(cams, dict) and set(cams) == set(CAMERAS)):
+        got = sorted(cams) if isinstance(cams, dict) else cams
+        raise bad(f"cameras must be exactly {list(CAMERAS)}, got {got!r}")
+    for name in CAMERAS:
+        cam = cams[name]
+        if not isinstance(cam, dict):
+            raise bad(f"camera {name!r} must be an object")
+        for side in ("width", "height"):
+            if not _int(cam.get(side), 1, MAX_IMAGE_SIDE):
+                raise bad(
+                    f"camera {name!r} {side} must be an integer from 1 to {MAX_IMAGE_SIDE}, "
+                    f"got {cam.get(side)!r}"
+                )
+        if not _matrix(cam.get("K"), 3):
+            raise bad(f"camera {name!r} K must be a 3x3 matrix of finite numbers")
+        pose = cam.get("world_from_camera")
+        if pose is not None and not _matrix(pose, 4):
+            raise bad(f"camera {name!r} world_from_camera must be null or a 4x4 matrix")
+        image = meta.graphs[f"{name}_encoder"].inputs
+        want = (1, cam["height"], cam["width"], 3)
+        if len(image) != 1 or image[0].shape != want or image[0].dtype != "uint8":
+            raise bad(f"{name}_encoder's input must be uint8 {want}, got {image}")
+
+
+def _validate_graphs(meta: ModelMeta, bad: Any) -> None:
+    for role, spec in meta.graphs.items():
+        for file, digest in ((spec.file, spec.sha256), *spec.external_data):
+            _plain_name(file, f"{role} file", bad)
+            if not _SHA256.match(digest):
+                raise bad(f"{role}: {file!r} has no SHA-256 (64 hex digits), got {digest!r}")
+        for t in spec.inputs + spec.outputs:
+            if t.dtype not in _DTYPES or not all(d >= 1 for d in t.shape):
+                raise bad(f"{role}: tensor {t.name!r} has dtype {t.dtype!r}, shape {t.shape}")
+    window = meta.common["history"] + 1
+    for t in meta.graphs["policy"].inputs:
+        if len(t.shape) != 3 or t.shape[:2] != (1, window):
+            raise bad(f"policy input {t.name!r} is {t.shape}, the history needs (1, {window}, n)")
+
+
+def _plain_name(name: str, what: str, bad: Any) -> None:
+    """A file of the model is a plain name in its directory: no path, no '..'."""
+    if (
+        not name
+        or name in (".", "..")
+        or "/" in name
+        or "\\" in name
+        or "\0" in name
+        or Path(name).name != name
+    ):
+        raise bad(f"{what} {name!r} must be a plain file name in the directory")
+
+
+def _read_inside(directory: Path, name: str, role: str) -> bytes:
+    """The bytes of a model file, refusing one that leads outside the directory (a link)."""
+    path = directory / name
+    if not path.is_file():
+        raise ModelDirError(f"{path}: missing ({role})")
+    if path.resolve().parent != directory.resolve():
+        raise ModelDirError(f"{path}: leads outside the model directory ({role})")
+    return path.read_bytes()
 
 
 def verify(directory: Path, threads: int = 1) -> tuple[ModelMeta, dict[str, Any]]:
@@ -190,15 +312,24 @@ def verify(directory: Path, threads: int = 1) -> tuple[ModelMeta, dict[str, Any]
     meta = read_meta(directory)
     expected = canonical(meta.common)
     sessions: dict[str, Any] = {}
+    directory = Path(directory)
     for role, spec in meta.graphs.items():
-        path = Path(directory) / spec.file
-        if not path.is_file():
-            raise ModelDirError(f"{path}: missing ({role})")
-        if sha256_file(path) != spec.sha256:
-            raise ModelDirError(
-                f"{path}: contents differ from the SHA-256 in {META_FILE} (altered or corrupt)"
-            )
-        sess = _session(path, spec, threads)
+        path = directory / spec.file
+        # Every byte onnxruntime reads is a byte hashed here: the graph goes to it from
+        # memory, its external data from a private folder holding only the hashed files.
+        with tempfile.TemporaryDirectory(prefix="civil-model-") as private:
+            blobs = {}
+            for name, digest in ((spec.file, spec.sha256), *spec.external_data):
+                blob = _read_inside(directory, name, role)
+                if hashlib.sha256(blob).hexdigest() != digest:
+                    raise ModelDirError(
+                        f"{directory / name}: contents differ from the SHA-256 in {META_FILE} "
+                        "(altered or corrupt)"
+                    )
+                blobs[name] = blob
+            for name, _ in spec.external_data:
+                (Path(private) / name).write_bytes(blobs[name])
+            sess = _session(path, blobs[spec.file], Path(private), spec, threads)
         props = sess.get_modelmeta().custom_metadata_map
         if props.get("civil.role") != role:
             raise ModelDirError(
@@ -210,18 +341,19 @@ def verify(directory: Path, threads: int = 1) -> tuple[ModelMeta, dict[str, Any]
     return meta, sessions
 
 
-def _session(path: Path, spec: GraphSpec, threads: int) -> Any:
+def _session(path: Path, model: bytes, external: Path, spec: GraphSpec, threads: int) -> Any:
     import onnxruntime as ort  # noqa: PLC0415
 
     opts = ort.SessionOptions()
+    opts.add_session_config_entry(
+        "session.model_external_initializers_file_folder_path", str(external)
+    )
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
     try:
-        sess = ort.InferenceSession(
-            str(path), sess_options=opts, providers=["CPUExecutionProvider"]
-        )
+        sess = ort.InferenceSession(model, sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as exc:
         raise ModelDirError(
             f"{path}: onnxruntime cannot load it ({str(exc).splitlines()[0][:200]})"
