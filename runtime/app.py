@@ -394,6 +394,8 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
                     )
                     outcome = loop.run_episode(reply.episode)
                 except SafetyStop as exc:
+                    if exc.reason == "no_camera":
+                        raise RunError(str(exc)) from None  # it cannot start
                     if exc.reason not in RETRIABLE or len(summary.retried) >= settings.retries:
                         raise
                     if not controller.stop_motion():

@@ -170,6 +170,13 @@ class PolicyLoop:
             ):
                 return
             time.sleep(0.01)
+        never = [name for name, c in self.cameras.items() if c.latest() is None]
+        if never:
+            raise SafetyStop(
+                "no_camera",
+                f"no frame from camera(s) {never} (the model's cameras) within "
+                f"{self.config.ready_timeout_s:.0f} s",
+            )
         raise SafetyStop(
             "stale_camera",
             f"no fresh joint state and camera frames within {self.config.ready_timeout_s:.0f} s",

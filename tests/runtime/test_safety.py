@@ -338,3 +338,14 @@ def test_rerun_serve_listens_on_this_computer_only() -> None:
         assert listening == [f"127.0.0.1:{port}"], listening
     finally:
         telemetry.close(timeout=2.0)
+
+
+def test_a_camera_that_never_sends_is_named_in_one_line() -> None:
+    d = MiniDriver("nocamera", cameras=("static",))
+    try:
+        proc = civil_run_attached(d, "--episodes", "1")
+        _out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2, err[-2000:]
+        assert err.count("\n") == 1 and "['ego']" in err, err
+    finally:
+        d.close()
