@@ -9,7 +9,9 @@ path the training writes its state after every epoch and goes on from one it fin
 from __future__ import annotations
 
 import copy
+import hashlib
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import astuple, dataclass, field, replace
@@ -181,6 +183,11 @@ class Run:
         """Record an epoch, write the training state, report it, and return the best
         (score, state_dict) so far; an epoch that ``keeps`` not is never the best."""
         first = 0 if phase == 1 else self.config.epochs
+        if keeps and not (math.isfinite(val.objective) and math.isfinite(val.action_mse)):
+            raise TrainingError(
+                f"phase {phase} validation is {val.objective} (action MSE {val.action_mse}) "
+                f"at epoch {epoch}: training diverged"
+            )
         score = val.objective if keeps else float("nan")
         self.history.add(
             epoch=first + epoch,
@@ -310,15 +317,21 @@ def _train(
 
 
 def _data_id(frames: Frames, train_eps: list[int], val_eps: list[int]) -> dict[str, Any]:
-    """What a training state must have been trained on to be continued on ``frames``."""
+    """What a training state must have been trained on to be continued on ``frames``: the
+    episodes, the split, and a SHA-256 of every tensor's content (images, masks, states,
+    markers, actions)."""
     return {
         "task": frames.meta.task,
         "episodes": [list(e) for e in frames.episodes],
         "play": [list(e) for e in frames.play],
         "train_episodes": list(train_eps),
         "val_episodes": list(val_eps),
-        "state_sum": float(frames.state.double().sum()),
+        "sha256": {k: _digest(getattr(frames, k)) for k in Frames.TENSORS},
     }
+
+
+def _digest(t: torch.Tensor) -> str:
+    return hashlib.sha256(t.contiguous().numpy().tobytes()).hexdigest()
 
 
 def _resumed(

@@ -2,20 +2,30 @@
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
 
 import civil.trainer.train as train_module
+from civil.dataset.format import Dataset
 from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.cli import main
-from civil.trainer.state import StateError, load_state, save_state, state_path
+from civil.trainer.data import split_episodes
+from civil.trainer.state import StateError, load_state, state_path
 from civil.trainer.train import TrainingError, train
 
 from .test_train import tiny
+
+
+def _datasets(f: h5py.File) -> list[str]:
+    names: list[str] = []
+    f.visititems(lambda n, obj: names.append(n) if isinstance(obj, h5py.Dataset) else None)
+    return names
 
 
 class _Stop(Exception):
@@ -83,11 +93,15 @@ def test_a_state_of_another_recipe_or_damaged_is_refused(
         train(tiny_pick_dataset, cfg, progress=_stop_after(1, 0), state=state)
     with pytest.raises(TrainingError, match="another recipe"):
         train(tiny_pick_dataset, replace(cfg, lr=cfg.lr / 2), state=state)
-    other = load_state(state)  # as if trained on a dataset with other states
-    other.data["state_sum"] += 1.0
-    save_state(state.with_name("other.state"), other)
+    # the same episodes with one action changed: the content is fingerprinted, not only
+    # the lengths
+    edited = tmp_path / "edited.hdf5"
+    shutil.copy(tiny_pick_dataset, edited)
+    with h5py.File(edited, "r+") as f:
+        actions = [n for n in _datasets(f) if n.endswith("/actions")]
+        f[actions[0]][3, 0] += 0.01
     with pytest.raises(TrainingError, match="other data or another split"):
-        train(tiny_pick_dataset, cfg, state=state.with_name("other.state"))
+        train(edited, cfg, state=state)
     # another thread count changes the speed, not the steps: it may go on
     more_threads = replace(cfg, threads=1)
     assert train(tiny_pick_dataset, more_threads, state=state).history["epoch"] == [0, 1]
@@ -129,3 +143,21 @@ def test_civil_train_resume_goes_on_and_without_it_refuses_the_state(
     assert "going on from" in capsys.readouterr().err
     assert not state.exists()  # the checkpoint holds it all
     assert load_checkpoint(out).history["epoch"] == [0, 1]
+
+
+def test_a_validation_that_goes_non_finite_fails_the_training(
+    tiny_pick_dataset: Path, tmp_path: Path
+) -> None:
+    """NaN actions in the validation episodes only: every training step is finite, the
+    validation is not, and the training stops instead of keeping the untrained weights."""
+    cfg = replace(tiny("bc", epochs=2), bf16=False, demos=4, play=1)
+    _, val_eps = split_episodes(cfg.demos, cfg.val_fraction, cfg.seed)
+    edited = tmp_path / "nan-val.hdf5"
+    shutil.copy(tiny_pick_dataset, edited)
+    with Dataset(edited) as ds:
+        names = [f"data/{ds.names()[i]}/actions" for i in val_eps]
+    with h5py.File(edited, "r+") as f:
+        for name in names:
+            f[name][...] = np.nan
+    with pytest.raises(TrainingError, match=r"phase 1 validation is nan .* training diverged"):
+        train(edited, cfg)
