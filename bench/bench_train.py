@@ -8,15 +8,16 @@ Steps: phase 1 end to end (encoders + policy, forward and backward, AdamW) on a 
 the way the trainer builds it (the preset's windows of k+1 steps in its chunks, each frame
 encoded once, with the preset's play frames for L_explicit); the policy alone on cached
 features (phase 1's later epochs); and phase 2 (the causal encoders against cached targets).
-Synthetic images at the cameras' sizes; float32, and bfloat16 autocast too where this CPU
+Synthetic images at the encoders' sizes (the trainer resizes once, when it loads); float32, and bfloat16 autocast too where this CPU
 computes it natively. Medians over the timed steps after a warm-up step, side by side.
 
 End to end: the wall time of ``civil-train DATA --preset fast`` per method, as a user runs
 it (a subprocess), with each phase's time from the checkpoint's history: phase 1's
 end-to-end epochs, its policy epochs on cached features (where the recipe has them), and
-phase 2. Beside it, a quick estimate of the schedule of every epoch end to end (100 + 20):
-``--baseline-epochs`` phase-1 epochs and one phase-2 epoch, their median times
-extrapolated (marked as such). ``--baseline-only`` skips the whole runs.
+phase 2. Beside it, quick estimates of the recipe and of the 30th round's (100 + 20 epochs,
+strides (2, 1, 2, 1), which it replaced): ``--baseline-epochs`` phase-1 epochs and one
+phase-2 epoch of each, their median times extrapolated to the recipe's epochs (marked as
+such), side by side in one run. ``--baseline-only`` skips the whole runs.
 """
 
 from __future__ import annotations
@@ -43,7 +44,15 @@ from civil.trainer.features import encode
 from civil.trainer.losses import Phase1, Phase2
 from civil.trainer.model import CivilModel
 
-BASELINE = {"encoder_epochs": 0, "epochs": 100, "phase2_epochs": 20}  # before cached features
+# The 30th round's fast recipe, which today's replaced: 100 + 20 epochs halving every 20,
+# the small CNN's strides (2, 1, 2, 1). Its rows run on today's trainer (images resized
+# once when loaded), so they time the recipe, not the older code.
+BEFORE = {
+    "train.epochs": 100,
+    "train.phase2_epochs": 20,
+    "train.lr_schedule": "halving",
+    "model.cnn_strides": "2,1,2,1",
+}
 
 
 def synthetic_rows(history: int, windows: int, chunk: int) -> np.ndarray:
@@ -160,10 +169,10 @@ def _phase_times(history: dict[str, list[float]], cfg: TrainConfig) -> dict[str,
 
 
 def _civil_train(
-    data: Path, method: str, demos: int, threads: int, settings: dict[str, int]
+    data: Path, method: str, demos: int, threads: int, settings: dict[str, object]
 ) -> tuple[float, dict[str, list[float]], TrainConfig]:
     """One ``civil-train --preset fast`` run as a user runs it (a subprocess), with
-    ``settings`` (``--set train.K=V``); its wall time (s), history and config."""
+    ``settings`` (``--set section.K=V``); its wall time (s), history and config."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"{method}.pt"
         argv = [
@@ -172,7 +181,7 @@ def _civil_train(
             "--out", str(out), "--no-progress",
         ]  # fmt: skip
         for k, v in settings.items():
-            argv += ["--set", f"train.{k}={v}"]
+            argv += ["--set", f"{k}={v}"]
         t0 = time.perf_counter()
         subprocess.run(argv, check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
         wall = time.perf_counter() - t0
@@ -186,17 +195,25 @@ def end_to_end(data: Path, method: str, demos: int, threads: int) -> dict[str, f
     return {"wall_s": wall, **_phase_times(history, cfg)}
 
 
-def baseline(data: Path, method: str, demos: int, threads: int, epochs: int) -> dict[str, float]:
-    """The recipe before cached features, extrapolated from ``epochs`` phase-1 epochs and
-    one phase-2 epoch to 100 + 20."""
-    short = {"encoder_epochs": 0, "epochs": epochs, "phase2_epochs": 1}
+def extrapolated(
+    data: Path, method: str, demos: int, threads: int, epochs: int, recipe: dict[str, object]
+) -> dict[str, float]:
+    """The fast recipe with ``recipe``'s settings (its own epochs: ``train.epochs`` and
+    ``train.phase2_epochs``), timed over ``epochs`` phase-1 epochs and one phase-2 epoch,
+    their median times extrapolated to the recipe's epochs."""
+    cfg = preset("fast", method)
+    full = {
+        1: int(recipe.get("train.epochs", cfg.epochs)),
+        2: int(recipe.get("train.phase2_epochs", cfg.phase2_epochs)),
+    }
+    short = {**recipe, "train.epochs": epochs, "train.phase2_epochs": 1}
     _, h, _ = _civil_train(data, method, demos, threads, short)
     ends = [0.0, *h["seconds"]]
-    per = {1: [], 2: []}
+    per: dict[int, list[float]] = {1: [], 2: []}
     for i, phase in enumerate(h["phase"]):
         per[phase].append(ends[i + 1] - ends[i])
-    p1 = statistics.median(per[1]) * BASELINE["epochs"]
-    p2 = statistics.median(per[2]) * BASELINE["phase2_epochs"] if per[2] else 0.0
+    p1 = statistics.median(per[1]) * full[1]
+    p2 = statistics.median(per[2]) * full[2] if per[2] else 0.0
     return {"wall_s": p1 + p2, "phase1_end_to_end_s": p1, "phase1_policy_s": 0.0, "phase2_s": p2}
 
 
@@ -210,7 +227,9 @@ def main() -> None:
     p.add_argument("--demos", type=int, default=40)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--methods", nargs="+", default=["civil", "bc"])
-    p.add_argument("--baseline-epochs", type=int, default=2, help="0: no baseline rows")
+    p.add_argument(
+        "--baseline-epochs", type=int, default=2, help="epochs of the extrapolated rows (0: none)"
+    )
     p.add_argument("--baseline-only", action="store_true", help="only the extrapolated rows")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
@@ -240,13 +259,15 @@ def main() -> None:
                     args.end_to_end, method, args.demos, args.threads
                 )
             if args.baseline_epochs:
-                rows[f"{method} end to end (extrapolated)"] = baseline(
-                    args.end_to_end, method, args.demos, args.threads, args.baseline_epochs
-                )
-        print(f"{'training (s)':<28}{'wall':>9}{'p1 e2e':>9}{'p1 policy':>11}{'phase 2':>9}")
+                for name, recipe in (("fast", {}), ("30th round's fast", BEFORE)):
+                    rows[f"{method} {name} (extrapolated)"] = extrapolated(
+                        args.end_to_end, method, args.demos, args.threads,
+                        args.baseline_epochs, recipe,
+                    )  # fmt: skip
+        print(f"{'training (s)':<42}{'wall':>9}{'p1 e2e':>9}{'p1 policy':>11}{'phase 2':>9}")
         for k, v in rows.items():
             print(
-                f"{k:<28}{v['wall_s']:>9.0f}{v['phase1_end_to_end_s']:>9.0f}"
+                f"{k:<42}{v['wall_s']:>9.0f}{v['phase1_end_to_end_s']:>9.0f}"
                 f"{v['phase1_policy_s']:>11.0f}{v['phase2_s']:>9.0f}"
             )
         out["end_to_end"] = rows
