@@ -14,10 +14,10 @@ computes it natively. Medians over the timed steps after a warm-up step, side by
 End to end: the wall time of ``civil-train DATA --preset fast`` per method, as a user runs
 it (a subprocess), with each phase's time from the checkpoint's history: phase 1's
 end-to-end epochs, its policy epochs on cached features (where the recipe has them), and
-phase 2. Beside it, quick estimates of the recipe and of the 30th round's (100 + 20 epochs,
-strides (2, 1, 2, 1), which it replaced): ``--baseline-epochs`` phase-1 epochs and one
-phase-2 epoch of each, their median times extrapolated to the recipe's epochs (marked as
-such), side by side in one run. ``--baseline-only`` skips the whole runs.
+phase 2. Beside it, quick estimates of the recipe and of the shorter schedules under trial
+(``TRIALS``): ``--baseline-epochs`` phase-1 epochs and one phase-2 epoch of each, their
+median times extrapolated to its own epochs (marked as such), side by side in one run.
+``--baseline-only`` skips the whole runs.
 """
 
 from __future__ import annotations
@@ -44,14 +44,15 @@ from civil.trainer.features import encode
 from civil.trainer.losses import Phase1, Phase2
 from civil.trainer.model import CivilModel
 
-# The 30th round's fast recipe, which today's replaced: 100 + 20 epochs halving every 20,
-# the small CNN's strides (2, 1, 2, 1). Its rows run on today's trainer (images resized
-# once when loaded), so they time the recipe, not the older code.
-BEFORE = {
-    "train.epochs": 100,
-    "train.phase2_epochs": 20,
-    "train.lr_schedule": "halving",
-    "model.cnn_strides": "2,1,2,1",
+# Shorter schedules under trial (docs/research/r32.md), timed beside the recipe: the
+# settings civil-train gets with --set.
+TRIALS = {
+    "35 + 10 cosine, strides 2211": {
+        "train.epochs": 35,
+        "train.phase2_epochs": 10,
+        "train.lr_schedule": "cosine",
+        "model.cnn_strides": "2,2,1,1",
+    },
 }
 
 
@@ -259,7 +260,7 @@ def main() -> None:
                     args.end_to_end, method, args.demos, args.threads
                 )
             if args.baseline_epochs:
-                for name, recipe in (("fast", {}), ("30th round's fast", BEFORE)):
+                for name, recipe in (("fast", {}), *TRIALS.items()):
                     rows[f"{method} {name} (extrapolated)"] = extrapolated(
                         args.end_to_end, method, args.demos, args.threads,
                         args.baseline_epochs, recipe,

@@ -346,21 +346,17 @@ class TrainConfig:
 
 
 def _fast(method: str) -> TrainConfig:
-    """A small CNN at 96x96 (static) and 64x64 (ego) whose two strided convolutions come
-    first (keypoint maps at 1/4 of the input, as before, for 0.6 of the arithmetic), for a
-    CPU: 35 phase-1 epochs end to end and 10 of phase 2, each phase's learning rate on a
-    cosine down to zero. The methods that train markers get the gate, taught the marker
-    each demonstration reached; every method weighs each demonstration's first window 10.
-    docs/decisions.md: the 30th round's 100 + 20 epochs at strides (2, 1, 2, 1) and
-    halving, the policy's epochs on cached features (``encoder_epochs``), 64x48 images."""
+    """A small CNN at 96x96 (static) and 64x64 (ego), for a CPU: 100 phase-1 epochs end to
+    end and 20 of phase 2, the learning rate halved every 20. The methods that train
+    markers get the gate, taught the marker each demonstration reached; every method weighs
+    each demonstration's first window 10. Shorter schedules tried on pick (the policy on
+    cached features; 35 or 50 epochs on a cosine with the strided convolutions first, at
+    96x64 or 64x48) lost there and are not in the recipe (docs/decisions.md)."""
     markers = MethodSwitches.of(method).marker_loss
     return TrainConfig(
         method=method,
         preset="fast",
-        model=ModelConfig(marker_select=markers, cnn_strides=(2, 2, 1, 1)),
-        epochs=35,
-        phase2_epochs=10,
-        lr_schedule="cosine",
+        model=ModelConfig(marker_select=markers),
         select_target_weight=1.0 if markers else 0.0,
         first_window_weight=10.0,
     )

@@ -50,8 +50,8 @@ OLD_TRAIN = {
 def test_the_fast_preset_is_its_recipe() -> None:
     for method in ("civil", "explicit", "bc", "implicit"):
         cfg = preset("fast", method)
-        assert (cfg.epochs, cfg.encoder_epochs, cfg.phase2_epochs) == (35, 0, 10)
-        assert cfg.lr_schedule == "cosine" and cfg.model.cnn_strides == (2, 2, 1, 1)
+        assert (cfg.epochs, cfg.encoder_epochs, cfg.phase2_epochs) == (100, 0, 20)
+        assert cfg.lr_schedule == "halving" and cfg.model.cnn_strides == (2, 1, 2, 1)
         assert (cfg.model.static_size, cfg.model.ego_size, cfg.shift_px) == ((96, 96), (64, 64), 1)
         assert cfg.policy_epochs == 0 and cfg.first_window_weight == 10.0
         markers = method in ("civil", "explicit")
@@ -82,7 +82,7 @@ def test_with_settings_reads_each_kind_of_field_and_names_the_recipe_custom() ->
     assert cfg.model.cnn_channels == (16, 32) and cfg.model.cnn_strides == (2, 2)
     assert cfg.model.marker_select is True
     assert cfg.preset == "custom" and base.preset == "fast"  # the recipe is left as it was
-    assert (cfg.method, cfg.epochs, cfg.model.ego_size) == ("civil", 35, base.model.ego_size)
+    assert (cfg.method, cfg.epochs, cfg.model.ego_size) == ("civil", 100, base.model.ego_size)
     for text, value in (("1", True), ("On", True), ("no", False), ("FALSE", False)):
         assert with_settings(base, [f"train.precise_norm={text}"]).precise_norm is value
     # Nothing changed, nothing to rename: the recipe's own value, or no setting at all.
@@ -274,7 +274,7 @@ def test_the_command_line_reaches_the_config_through_set() -> None:
     # --epochs scales the recipe's phase-2 epochs with it (and its encoder epochs, where
     # it has some: the fast recipe trains every epoch end to end)
     scaled = recipe(_args("--epochs", "20"))
-    assert (scaled.epochs, scaled.encoder_epochs, scaled.phase2_epochs) == (20, 0, 6)
+    assert (scaled.epochs, scaled.encoder_epochs, scaled.phase2_epochs) == (20, 0, 4)
     assert recipe(_args("--epochs", "1")).phase2_epochs == 1
     for retired in (["--no-bf16"], ["--batch", "4"], ["--chunk", "2"], ["--pooled"]):
         with pytest.raises(SystemExit):
