@@ -189,7 +189,7 @@ def _run(args: argparse.Namespace) -> int:
     import torch  # noqa: PLC0415
 
     from civil.trainer.checkpoint import load_checkpoint, save_checkpoint  # noqa: PLC0415
-    from civil.trainer.device import init_distributed  # noqa: PLC0415
+    from civil.trainer.device import Device, init_distributed  # noqa: PLC0415
     from civil.trainer.history import History  # noqa: PLC0415
     from civil.trainer.plot import plot_history  # noqa: PLC0415
     from civil.trainer.state import state_path  # noqa: PLC0415
@@ -201,6 +201,7 @@ def _run(args: argparse.Namespace) -> int:
         config = phase2_recipe(args, phase1_from.config)
     else:
         config = recipe(args)
+    Device.resolve(config.device, config.bf16)  # a device that is not there: before the data
     check_data(args.data)
     init = _init_weights(args.init_weights)
     distributed = init_distributed()

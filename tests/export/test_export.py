@@ -120,7 +120,9 @@ def test_check_catches_a_tampered_shape(exported: Path) -> None:
     doc = json.loads((exported / META_FILE).read_text())
     doc["graphs"]["policy"]["inputs"][0]["shape"] = [1, 3, 8]
     (exported / META_FILE).write_text(json.dumps(doc))
-    with pytest.raises(ModelDirError, match="differ from the declared"):
+    # refused by the metadata's own check (the policy's window against the history) before
+    # the graphs are compared
+    with pytest.raises(ModelDirError, match=r"the history needs \(1, 5, n\)"):
         verify(exported)
     assert _check(exported).returncode == 1
 

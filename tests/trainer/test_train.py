@@ -550,7 +550,8 @@ def test_precise_norm_gives_the_batchnorms_the_statistics_of_the_training_frames
         pool = episode_frames(frames.episodes, result.train_episodes)
         sample = np.random.default_rng(cfg.seed).permutation(pool)[:1024]
         use_mask = result.config.switches.masked_phase1
-        recalibrate_norms(m.encoders, frames, sample, use_mask, CPU)
+        trained_on = frames.at_sizes(m.cfg.static_size, m.cfg.ego_size)  # as the training
+        recalibrate_norms(m.encoders, trained_on, sample, use_mask, CPU)
         after = stats()
         assert len(after) == 4  # both pooled norms' mean and variance
         return all(
