@@ -20,6 +20,7 @@ import io
 import json
 import logging
 import math
+import os
 import shutil
 import tempfile
 import time
@@ -358,6 +359,11 @@ def export(
     report = ExportReport(out=out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    # mkdtemp makes the directory 0700; the model directory is read by other users (the
+    # robot's service account), so it gets what mkdir would give it under the umask.
+    umask = os.umask(0o022)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
     try:
         parity_inputs = _parity_inputs(ck, sp, parity_examples, rng)
         for role, module in graphs.items():

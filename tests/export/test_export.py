@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -276,3 +278,13 @@ def test_a_checkpoint_with_incomplete_metadata_is_one_line(
     assert r.returncode == 2, r.stdout + r.stderr
     assert r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
     assert not (tmp_path / "out").exists() and _leftovers(tmp_path) == []
+
+
+def test_the_model_directory_gets_the_umask_s_permissions_not_0700(tmp_path: Path) -> None:
+    ck = make_checkpoint(tmp_path / "model.pt", "civil", "small_cnn")
+    old = os.umask(0o022)
+    try:
+        export(ck, tmp_path / "out")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o755
