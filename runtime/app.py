@@ -11,7 +11,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -128,6 +128,7 @@ class Summary:
     telemetry_dropped: int = 0
     stopped_by: str | None = None
     stop_detail: str = ""
+    task: str = ""  # the task the scenarios were drawn from (--task, else the model's)
     retried: list[dict[str, Any]] = field(default_factory=list)  # episodes run again, and why
     per_episode: list[dict[str, Any]] = field(default_factory=list)
     tick_ms: list[float] = field(default_factory=list)
@@ -303,8 +304,13 @@ def reset_robot(
     return reply, meta
 
 
-def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
-    """Run episodes; on any safety stop the arm is stopped and ``stopped_by`` says why."""
+def run(
+    settings: RunSettings,
+    stop: threading.Event | None = None,
+    on_episode: Callable[[Summary], None] | None = None,
+) -> Summary:
+    """Run episodes; on any safety stop the arm is stopped and ``stopped_by`` says why.
+    ``on_episode`` is called with the summary after each finished episode (progress)."""
     stop = stop or threading.Event()
     summary = Summary()
     settings.rerun.check()
@@ -313,6 +319,7 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
     except ModelDirError as exc:
         raise RunError(f"model refused: {exc}") from None
     task = settings.task or policy.meta.task
+    summary.task = task
     if task != policy.meta.task:
         log.warning("the model was trained on %r, running it on %r", policy.meta.task, task)
     requests = list(scenario_requests(settings, task))
@@ -432,6 +439,8 @@ def run(settings: RunSettings, stop: threading.Event | None = None) -> Summary:
                     outcome.steps,
                 )
                 i += 1
+                if on_episode is not None:
+                    on_episode(summary)
         except SafetyStop as exc:
             summary.stopped_by = exc.reason
             summary.stop_detail = str(exc)

@@ -19,6 +19,7 @@ import logging
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from civil.runtime.app import SHIPPED_MODEL, RunError, RunSettings, Summary, run
@@ -87,7 +88,9 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
     )
 
 
-def run_command(prog: str, args: argparse.Namespace) -> tuple[int, Summary | None]:
+def run_command(
+    prog: str, args: argparse.Namespace, on_episode: Callable[[Summary], None] | None = None
+) -> tuple[int, Summary | None]:
     """Run with signal handling; returns the exit status and the summary (None if it
     could not start)."""
     logging.basicConfig(
@@ -102,7 +105,7 @@ def run_command(prog: str, args: argparse.Namespace) -> tuple[int, Summary | Non
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     try:
-        summary = run(settings_from(args), stop)
+        summary = run(settings_from(args), stop, on_episode)
     except (RunError, CameraError, TelemetryError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2, None
@@ -123,7 +126,8 @@ def print_summary(summary: Summary, as_json: bool) -> None:
         print(
             f"policy tick p50 {s['policy_tick_ms_p50']:.2f} ms, p99 {s['policy_tick_ms_p99']:.2f} ms; "
             f"loop jitter p99 {s['loop_jitter_ms_p99']:.2f} ms; deadline misses {s['deadline_misses']}; "
-            f"telemetry dropped {s['telemetry_dropped']}; stopped by {s['stopped_by']}"
+            f"telemetry dropped {s['telemetry_dropped']}; "
+            + ("completed" if s["stopped_by"] is None else f"stopped by {s['stopped_by']}")
         )
 
 

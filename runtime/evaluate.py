@@ -1,7 +1,7 @@
 """``civil-eval``: success rate of an exported policy on scenarios, through the full runtime.
 
     civil-eval --model DIR --task pick (--split test|train | --scenarios FILE) --episodes N
-               [--seed S] [--retries N] [--json] [--plot PATH]
+               [--seed S] [--retries N] [--json] [--plot PATH] [--no-progress]
 
 It runs exactly what ``civil-run`` runs (a real driver over Zenoh, the ONNX models, the
 controller) and reports the success rate overall and separately for target regions seen
@@ -14,6 +14,9 @@ status 1, as in ``civil-run``. With ``--retries N``, an episode stopped because 
 fell behind (stale camera frames or joint states, missed deadlines) is instead run again
 from its reset, N times at most in the whole evaluation; the summary counts the retries
 and their reasons. Other stops (the driver lost, a signal, NaN from the model) always end it.
+
+A progress bar (episodes done, successes so far) runs on stderr, never on the ``--json``
+line; ``--no-progress`` turns it off.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -87,13 +91,41 @@ def plot(summary: Summary, path: Path, title: str) -> None:
     cv2.imwrite(str(path), img)
 
 
+class _Progress:
+    """A tqdm bar over the episodes on stderr (none where tqdm is not installed: the
+    runtime's own dependencies do not include it)."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self._bar: Any = None
+        if not enabled:
+            return
+        try:
+            from tqdm import tqdm  # noqa: PLC0415
+        except ImportError:
+            return
+        self._bar = tqdm(total=total, desc="civil-eval", unit="ep", file=sys.stderr)
+
+    def __call__(self, summary: Summary) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix(successes=summary.successes, refresh=False)
+            self._bar.update(summary.episodes - self._bar.n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="civil-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     add_run_arguments(p)
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--plot", type=Path, help="PNG to write (default: eval-<task>-<split>.png here)")
+    p.add_argument(
+        "--plot",
+        type=Path,
+        help="PNG to write (default: eval-TASK-SPLIT.png here, TASK the model's unless --task)",
+    )
     p.add_argument(
         "--retries",
         type=int,
@@ -101,8 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         help="episodes stopped by a stale camera or state or missed deadlines to run again, "
         "in all (default 0: the first safety stop ends the evaluation)",
     )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = p.parse_args(argv)
-    code, summary = run_command("civil-eval", args)
+    progress = _Progress(args.episodes, enabled=not args.no_progress)
+    try:
+        code, summary = run_command("civil-eval", args, progress)
+    finally:
+        progress.close()
     if summary is None:
         return code
     s = summary.as_json()
@@ -111,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.scenarios
         else f"{args.split} split, seeds {args.seed}..{args.seed + args.episodes - 1}"
     )
-    out = args.plot or Path(f"eval-{args.task or 'task'}-{args.split}.png")
+    out = args.plot or Path(f"eval-{summary.task}-{args.split}.png")
     plot(summary, out, f"{Path(args.model).name}: {source}")
     if args.json:
         print(

@@ -28,6 +28,8 @@ def test_eval_reports_each_episode_where_its_target_stood(tmp_path: Path) -> Non
         "--plot", str(plot), "--retries", "3", "--json",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
+    assert len(r.stdout.splitlines()) == 1  # the progress bar stays on stderr
+    assert "2/2" in r.stderr
     s = last_json(r.stdout)
     eps = s["per_episode"]
     assert [e["seed"] for e in eps] == [500003, 500004] and s["episodes"] == 2
