@@ -456,6 +456,15 @@ def run(
             if not stopped and summary.stopped_by is None:
                 summary.stopped_by = "exception"
                 summary.stop_detail = "the arm did not come to rest"
+            telemetry.put(
+                Event(
+                    time.monotonic() - loop.t0,
+                    "run completed"
+                    if summary.stopped_by is None
+                    else f"run stopped by {summary.stopped_by}: {summary.stop_detail}",
+                    level="INFO" if summary.stopped_by is None else "ERROR",
+                )
+            )
         summary.steps = loop.stats.steps
         summary.deadline_misses = loop.stats.deadline_misses
         summary.tick_ms = loop.stats.tick_ms

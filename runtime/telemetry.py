@@ -20,6 +20,7 @@ import os
 import queue
 import shutil
 import sys
+import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +31,13 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 TIMELINE = "time"  # seconds since the run started
-TICK = "tick"  # policy tick number
+TICK = "tick"  # policy tick number, counted over the whole run
+EPISODE = "episode"  # the driver's episode number, set by each episode's events
+# The robot's base frame in the URDF. The model's "world" (where its fixed cameras stand,
+# world_from_camera) is the robot's base frame: the simulator stands the base at the origin.
+BASE_FRAME = "panda_link0"
+STATIC_CAMERA_FRAME = "static_camera"
+STATIC_IMAGE_FRAME = "static_camera/image"
 QUEUE_SIZE = 256
 FRANKA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
@@ -113,6 +120,17 @@ def franka_urdf() -> Path | None:
         return None
     path = Path(next(iter(spec.submodule_search_locations))) / "franka_panda" / "panda.urdf"
     return path if path.is_file() else None
+
+
+def load_urdf_tree(rr: Any, urdf: Path, entity_path_prefix: str) -> Any:
+    """The URDF as Rerun's ``UrdfTree``, its meshes resolved. pybullet_data's panda.urdf
+    names them ``package://meshes/...`` relative to its own folder, which Rerun cannot
+    resolve: the tree is read from a copy whose mesh paths are absolute."""
+    text = urdf.read_text().replace("package://", f"{urdf.parent.resolve()}/")
+    with tempfile.TemporaryDirectory(prefix="civil-urdf-") as tmp:
+        copy = Path(tmp) / urdf.name
+        copy.write_text(text)
+        return rr.urdf.UrdfTree.from_file_path(copy, entity_path_prefix=entity_path_prefix)
 
 
 class Telemetry:
@@ -205,11 +223,14 @@ class Telemetry:
         rr = self._rr
         rec = self._rec
         self._joints: dict[str, Any] = {}
+        # One transform tree for the 3D view: its origin ("world") is the robot's base
+        # frame, and the camera and the markers hang from it by named frames.
+        rec.log("world", rr.CoordinateFrame(BASE_FRAME), static=True)
         urdf = franka_urdf()
         if urdf is not None:
             try:
-                rec.log_file_from_path(urdf, entity_path_prefix="world/robot", static=True)
-                tree = rr.urdf.UrdfTree.from_file_path(urdf)
+                tree = load_urdf_tree(rr, urdf, "world/robot")
+                tree.log_to_recording(rec)  # meshes as static assets, once
                 self._joints = {
                     j.name: j for j in tree.joints() if j.name in FRANKA_JOINTS + FINGER_JOINTS
                 }
@@ -218,15 +239,32 @@ class Telemetry:
         if static_K is not None and static_pose is not None:
             rec.log(
                 "world/static_camera",
-                rr.Transform3D(translation=static_pose[:3, 3], mat3x3=static_pose[:3, :3]),
+                rr.Transform3D(
+                    translation=static_pose[:3, 3],
+                    mat3x3=static_pose[:3, :3],
+                    parent_frame=BASE_FRAME,
+                    child_frame=STATIC_CAMERA_FRAME,
+                ),
                 static=True,
             )
             h, w = round(static_K[1, 2] * 2), round(static_K[0, 2] * 2)
             rec.log(
                 "world/static_camera/image",
                 rr.Pinhole(
-                    image_from_camera=static_K, width=w, height=h, camera_xyz=rr.ViewCoordinates.RDF
+                    image_from_camera=static_K,
+                    width=w,
+                    height=h,
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    parent_frame=STATIC_CAMERA_FRAME,
+                    child_frame=STATIC_IMAGE_FRAME,
                 ),
+                rr.CoordinateFrame(STATIC_IMAGE_FRAME),  # the image lies in the image plane
+                static=True,
+            )
+            # The predicted markers are points in the camera's frame (m).
+            rec.log(
+                "world/static_camera/markers",
+                rr.CoordinateFrame(STATIC_CAMERA_FRAME),
                 static=True,
             )
         for i in range(7):
@@ -262,9 +300,8 @@ class Telemetry:
         if t.ego_image is not None:
             rec.log("cameras/ego", rr.Image(t.ego_image))
         if len(t.markers_cam):
-            # Points in the camera frame show on the image (through the pinhole) and in 3D.
             rec.log(
-                "world/static_camera/image/markers",
+                "world/static_camera/markers",
                 rr.Points3D(t.markers_cam, radii=0.012, colors=[255, 0, 255]),
             )
         for i in range(7):
@@ -288,6 +325,8 @@ class Telemetry:
     def _log_event(self, e: Event) -> None:
         rr, rec = self._rr, self._rec
         rec.set_time(TIMELINE, duration=e.time)
+        if e.episode >= 0:  # the ticks that follow belong to this episode
+            rec.set_time(EPISODE, sequence=e.episode)
         rec.log("events", rr.TextLog(e.text, level=e.level))
         if e.success is not None:
             rec.log("episode/success", rr.Scalars(1.0 if e.success else 0.0))

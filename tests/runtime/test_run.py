@@ -22,9 +22,10 @@ from civil.runtime.controller import ArmController
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import META_FILE, ModelDirError, verify
 from civil.runtime.protocol import JointState, JointVelocityCommand
-from civil.runtime.telemetry import TelemetrySettings
+from civil.runtime.telemetry import EPISODE, TelemetrySettings
 from civil.runtime.transport import Latest, open_client_session
 from tests.conftest import DriverProcess, start_driver
+from tests.runtime.test_telemetry import assert_robot_tree, column_values, read_recording
 
 # The simulated Franka renders its cameras and the runtime keeps its policy rate in real
 # time: README's test command runs these alone, after the rest have run on both cores.
@@ -86,7 +87,7 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
     for entity in (
         "/world/static_camera/image",
         "/cameras/ego",
-        "/world/static_camera/image/markers",
+        "/world/static_camera/markers",
         "/robot/q/j1",
         "/robot/dq/target/j1",
         "/robot/dq/smoothed/j1",
@@ -97,6 +98,13 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
         "/world/robot",
     ):
         assert entity in printed, entity
+    # Read back with the SDK: the meshes resolved, one frame tree, the episode timeline and
+    # the run's outcome among the events.
+    rec = read_recording(rrd)
+    assert_robot_tree(rec)
+    assert EPISODE in rec["/robot/q/j1"]["timelines"]
+    texts = str(column_values(rec["/events"], "TextLog:text"))
+    assert "run completed" in texts and ("success" in texts or "time limit" in texts)
 
 
 def _attach(driver: DriverProcess, model: Path, **kw) -> RunSettings:
