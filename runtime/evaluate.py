@@ -92,20 +92,22 @@ def plot(summary: Summary, path: Path, title: str) -> None:
 
 
 class _Progress:
-    """A tqdm bar over the episodes on stderr (none where tqdm is not installed: the
-    runtime's own dependencies do not include it)."""
+    """A tqdm bar over the episodes on stderr, opened when the first episode ends, so that
+    a run refused before it starts prints its one line alone (none where tqdm is not
+    installed: the runtime's own dependencies do not include it)."""
 
     def __init__(self, total: int, enabled: bool) -> None:
+        self._total, self._enabled = total, enabled
         self._bar: Any = None
-        if not enabled:
-            return
-        try:
-            from tqdm import tqdm  # noqa: PLC0415
-        except ImportError:
-            return
-        self._bar = tqdm(total=total, desc="civil-eval", unit="ep", file=sys.stderr)
 
     def __call__(self, summary: Summary) -> None:
+        if self._bar is None and self._enabled:
+            try:
+                from tqdm import tqdm  # noqa: PLC0415
+            except ImportError:
+                self._enabled = False
+                return
+            self._bar = tqdm(total=self._total, desc="civil-eval", unit="ep", file=sys.stderr)
         if self._bar is not None:
             self._bar.set_postfix(successes=summary.successes, refresh=False)
             self._bar.update(summary.episodes - self._bar.n)
