@@ -11,6 +11,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -169,13 +171,25 @@ def test_civil_run_refuses_a_slow_model_in_one_line(tmp_path: Path) -> None:
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "policy_rate_hz" in r.stderr
 
 
-def _controller(d: MiniDriver):
-    session = open_client_session(d.settings)
-    states = Latest(session, d.keys.state, JointState.decode)
-    assert states.wait(10.0) is not None
-    controller = ArmController(session, d.keys, states, record=True)
-    controller.start()
-    return session, controller
+@contextmanager
+def _controller(name: str) -> Iterator[tuple[MiniDriver, ArmController]]:
+    """A MiniDriver and a started ArmController on it, all closed afterwards."""
+    d = MiniDriver(name)
+    session = None
+    controller = None
+    try:
+        session = open_client_session(d.settings)
+        states = Latest(session, d.keys.state, JointState.decode)
+        assert states.wait(10.0) is not None
+        controller = ArmController(session, d.keys, states, record=True)
+        controller.start()
+        yield d, controller
+    finally:
+        if controller is not None:
+            controller.close()
+        if session is not None:
+            session.close()
+        d.close()
 
 
 def _assert_ramped_to_rest(controller: ArmController) -> None:
@@ -188,9 +202,7 @@ def _assert_ramped_to_rest(controller: ArmController) -> None:
 def test_the_controller_stops_the_arm_when_no_fresh_action_comes() -> None:
     """A policy tick that hangs (a 0.01 Hz model's was 28 s): the controller thread stops
     the arm after the action timeout by itself, and says why."""
-    d = MiniDriver("stale-action")
-    session, controller = _controller(d)
-    try:
+    with _controller("stale-action") as (_, controller):
         controller.begin_episode(action_timeout_s=0.3, ends_at=time.monotonic() + 60.0)
         dq = np.zeros(7)
         dq[0] = 0.5
@@ -203,16 +215,10 @@ def test_the_controller_stops_the_arm_when_no_fresh_action_comes() -> None:
         controller.set_target(dq, 0.0)  # a late action does not restart the arm
         time.sleep(0.1)
         assert np.allclose(controller.velocity, 0.0, atol=1e-4)
-    finally:
-        controller.close()
-        session.close()
-        d.close()
 
 
 def test_the_controller_stops_the_arm_when_the_episode_time_is_up() -> None:
-    d = MiniDriver("time-up")
-    session, controller = _controller(d)
-    try:
+    with _controller("time-up") as (_, controller):
         controller.begin_episode(action_timeout_s=5.0, ends_at=time.monotonic() + 0.4)
         dq = np.zeros(7)
         dq[1] = 0.5
@@ -222,10 +228,6 @@ def test_the_controller_stops_the_arm_when_the_episode_time_is_up() -> None:
             time.sleep(0.05)
         assert controller.fault is None
         _assert_ramped_to_rest(controller)
-    finally:
-        controller.close()
-        session.close()
-        d.close()
 
 
 def test_a_command_gap_longer_than_the_ttl_ends_the_run() -> None:
@@ -255,9 +257,7 @@ def test_a_joint_past_its_limit_brakes_within_the_limits_and_stops_the_episode()
     """Joint 1 moving at 1 rad/s is reported past its upper limit (pushed by contact, or a
     sensor): the commands decelerate under the acceleration limit instead of cutting to
     zero in one cycle, and the controller says why it stopped."""
-    d = MiniDriver("pastlimit")
-    session, controller = _controller(d)
-    try:
+    with _controller("pastlimit") as (d, controller):
         controller.begin_episode(action_timeout_s=5.0, ends_at=time.monotonic() + 60.0)
         dq = np.zeros(7)
         dq[0] = 1.0
@@ -274,10 +274,6 @@ def test_a_joint_past_its_limit_brakes_within_the_limits_and_stops_the_episode()
         assert controller.fault is not None and controller.fault.reason == "joint_limit"
         assert "joint 1" in controller.fault.detail and "upper limit" in controller.fault.detail
         _assert_ramped_to_rest(controller)
-    finally:
-        controller.close()
-        session.close()
-        d.close()
 
 
 def test_civil_run_stops_with_joint_limit_when_a_joint_is_past_it() -> None:
