@@ -340,13 +340,17 @@ def test_a_second_writer_is_refused_while_another_process_writes(tmp_path: Path)
     the first has finished; a lock left by a writer killed with -9 stops no one."""
     out = _finished(tmp_path / "d.hdf5", 5)
     root = Path(__file__).parents[2]
-    holder = subprocess.Popen(
-        [sys.executable, "-c", HOLDER_SCRIPT.format(out=str(out))],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=root,
-    )
+
+    def writer() -> subprocess.Popen:  # a process that writes to ``out`` until told to go on
+        return subprocess.Popen(
+            [sys.executable, "-c", HOLDER_SCRIPT.format(out=str(out))],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=root,
+        )
+
+    holder = writer()
     try:
         assert holder.stdout.readline() == "holding\n"
         index = out.read_bytes()
@@ -362,13 +366,7 @@ def test_a_second_writer_is_refused_while_another_process_writes(tmp_path: Path)
     assert not (tmp_path / "d.hdf5.writer.lock").exists() and check(out) == []
     with Dataset(out) as ds:
         assert [len(ds.episode(n)) for n in ds.names()] == [5, 5, 6]
-    killed = subprocess.Popen(
-        [sys.executable, "-c", HOLDER_SCRIPT.format(out=str(out))],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=root,
-    )
+    killed = writer()
     assert killed.stdout.readline() == "holding\n"
     killed.kill()
     killed.wait()
