@@ -261,7 +261,8 @@ def _train(
         config = replace(config, model=replace(config.model, marker_dim=meta.marker_dim))
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
     history = History()
-    data_id = _data_id(frames, train_eps, val_eps)
+    # a SHA-256 of the whole dataset, needed only where a training state is kept
+    data_id = _data_id(frames, train_eps, val_eps) if state is not None else {}
     resumed = _resumed(state, config, data_id)
     if resumed is not None:
         history = History.from_dict(resumed.history)
