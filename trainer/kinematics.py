@@ -6,31 +6,19 @@ needs, and the relation between the hand and the block is what the expert acts o
 Computed inside the model (and so inside the exported ONNX graph) from the joint
 positions the robot reports; nothing changes on the wire.
 
-Franka's published Denavit-Hartenberg parameters (Craig's convention), base frame at
-the robot's base; the grasp point is 0.105 m beyond the flange along its z axis (between
-the fingertips, as pybullet_data's panda_grasptarget; Franka's nominal TCP is 0.1034 m).
+Franka's published parameters (``civil.common.panda``): the Denavit-Hartenberg table in
+Craig's convention and the grasp point 0.105 m beyond the flange.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 
 import torch
 from torch import nn
 
-# (a, d, alpha) per joint; theta is the joint position.
-DH = (
-    (0.0, 0.333, 0.0),
-    (0.0, 0.0, -math.pi / 2),
-    (0.0, 0.316, math.pi / 2),
-    (0.0825, 0.0, math.pi / 2),
-    (-0.0825, 0.384, -math.pi / 2),
-    (0.0, 0.0, math.pi / 2),
-    (0.088, 0.0, math.pi / 2),
-)
-FLANGE_D = 0.107  # m, joint 7 to the flange
-GRASP_OFFSET = 0.105  # m, flange to the grasp point
+from civil.common.panda import DH, FLANGE_D, GRASP_OFFSET
+
 DAMPING = 0.02  # damped least squares: bounds joint speed near singularities
 POSTURE_GAIN = 1.0  # 1/s, the null-space pull toward the demonstrations' posture
 
