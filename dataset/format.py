@@ -1,16 +1,19 @@
-"""The on-disk dataset: HDF5 in robomimic's layout, with CIVIL's extra keys.
+"""The on-disk dataset: HDF5 that robomimic's loaders read, with CIVIL's extra keys.
 
 The collector writes it and the trainer reads it; this module needs only numpy and h5py
 (no torch, no pybullet). Layout of a finished file::
 
     /data                       attrs: format_version, task, frame_rate_hz, cameras (JSON:
                                        size, intrinsics K, extrinsics), marker_dim,
-                                       marked, relevant, state_names, action_names, total
+                                       marked, relevant, state_names, action_names, total,
+                                       env_args (JSON, for robomimic: ``env_args()``)
     /data/demo_N                attrs: num_samples, scenario (JSON), prompts (JSON),
                                        relevant (JSON), seen, success, source_index,
                                        action_noise (rad/s std of the perturbation of the
                                        executed actions; the recorded ones are the expert's)
     /data/demo_N/actions        (T, 8) float32   u: 7 joint velocities rad/s + gripper 0/1
+    /data/demo_N/rewards        (T,) float32     1 at the last step of a successful demo, else 0
+    /data/demo_N/dones          (T,) uint8       1 at the last step (the episode ends), else 0
     /data/demo_N/obs/state      (T, 8) float32   x: 7 joint angles rad + gripper width m
     /data/demo_N/obs/static_image (T, 200, 200, 3) uint8
     /data/demo_N/obs/ego_image  (T, 84, 84, 3) uint8
@@ -21,7 +24,17 @@ The collector writes it and the trainer reads it; this module needs only numpy a
                                        relevant objects (NaN where not visible)
     /data/demo_N/obs/static_mask, ego_mask    (T, H, W) uint8: 1 inside those boxes
     /data/demo_N/obs/ego_pose   (T, 4, 4) float32 world-from-camera of the hand camera
-    /play/play_N/...            the same obs, no actions
+    /play/play_N/...            the same obs, no actions (nor rewards, dones)
+    /mask/train, /mask/valid    (n,) bytes: the demo_N names of each split, by whole
+                                       episode (``split_demos``); play episodes are in
+                                       neither
+
+What robomimic's loaders read (``robomimic.utils.file_utils.get_env_metadata_from_dataset``,
+``robomimic.utils.dataset.SequenceDataset`` with ``filter_by_attribute="train"`` or
+``"valid"``): /data/demo_N with ``num_samples``, ``obs/<key>``, ``actions``, ``rewards``,
+``dones``; /mask; ``env_args``. No ``next_obs`` is stored (it would double the file):
+open it with ``SequenceDataset(..., load_next_obs=False)``. A file written before these
+fields existed gets them from ``civil-data upgrade FILE`` (civil.dataset.upgrade).
 
 Physical bounds: ``civil-data check`` (and civil-train before it trains) refuses values
 no recording of an arm can hold, a unit error or a corrupt buffer (1e30), with bounds far
@@ -79,12 +92,21 @@ class CameraInfo:
     height: int
     K: list[list[float]]  # 3x3 intrinsics, px
     world_from_camera: list[list[float]] | None  # 4x4 for a fixed camera; None if it moves
+    # 4x4 for a camera fixed to the hand: its pose in the hand's frame (panda_hand), camera
+    # axes OpenCV's; None for a fixed camera, or where the recording did not say.
+    hand_from_camera: list[list[float]] | None = None
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
             raise ValueError(f"CameraInfo size must be positive, got {self.width}x{self.height}")
         if np.asarray(self.K).shape != (3, 3):
             raise ValueError(f"CameraInfo.K must be 3x3, got {np.asarray(self.K).shape}")
+        for name in ("world_from_camera", "hand_from_camera"):
+            pose = getattr(self, name)
+            if pose is not None and (
+                np.asarray(pose).shape != (4, 4) or not np.all(np.isfinite(pose))
+            ):
+                raise ValueError(f"CameraInfo.{name} must be null or a finite 4x4 matrix")
 
 
 @dataclass(frozen=True)
@@ -120,6 +142,7 @@ class DatasetMeta:
         attrs["relevant"] = json.dumps(list(self.relevant))
         attrs["state_names"] = json.dumps(STATE_NAMES)
         attrs["action_names"] = json.dumps(ACTION_NAMES)
+        attrs["env_args"] = json.dumps(env_args(self))
 
     @classmethod
     def from_attrs(cls, attrs: h5py.AttributeManager, where: str) -> DatasetMeta:
@@ -177,12 +200,86 @@ class Episode:
         return len(self.state)
 
 
+# ---------------------------------------------------------------- what robomimic reads
+
+# robomimic's EnvType.GYM_TYPE. Its loaders only carry ``env_args`` along; the type decides
+# which env class robomimic would build for a rollout. ROBOSUITE_TYPE (1) would have its
+# code treat the kwargs as robosuite's (controller configs, camera names), IG_MOMART (3)
+# as iGibson's; GYM_TYPE assumes nothing beyond a name. robomimic cannot build our
+# simulator from it (its EnvGym calls ``gym.make(env_name)``, which no gym registry knows):
+# rollouts are civil-eval's.
+ROBOMIMIC_ENV_TYPE = 2
+SIMULATOR = "civil-sim"  # PyBullet Franka Panda, civil.sim_robot.env.SimEnv
+# The validation split civil-train makes with its defaults (TrainConfig.val_fraction and
+# seed; civil.trainer.data.split_episodes): the same rule, so that robomimic's valid demos
+# are the trainer's.
+VAL_FRACTION = 0.1
+SPLIT_SEED = 0
+MASK_KEYS = ("train", "valid")
+
+
+def env_args(meta: DatasetMeta) -> dict[str, Any]:
+    """robomimic's ``data.attrs["env_args"]``: our simulator, the task and the env's
+    keyword arguments (``SimEnv(control_hz=...)``, the task its scenarios are drawn from)."""
+    return {
+        "env_name": SIMULATOR,
+        "type": ROBOMIMIC_ENV_TYPE,
+        "env_kwargs": {"task": meta.task, "control_hz": meta.frame_rate_hz},
+    }
+
+
+def rewards_and_dones(n: int, success: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse (T,) rewards, 1 at the last step of a successful demonstration, and (T,)
+    dones, 1 at the last step of every one (robomimic's ``done_mode`` 2: at success and at
+    the end)."""
+    rewards = np.zeros(n, np.float32)
+    dones = np.zeros(n, np.uint8)
+    if n:
+        rewards[-1] = float(bool(success))
+        dones[-1] = 1
+    return rewards, dones
+
+
+def split_demos(n: int) -> tuple[list[int], list[int]]:
+    """Indices of the training and validation demonstrations among ``n`` (in ``demo_N``
+    order): whole episodes, the trainer's split with its default fraction and seed."""
+    order = np.random.default_rng(SPLIT_SEED).permutation(n).tolist()
+    n_val = round(VAL_FRACTION * n)
+    if n >= 2:
+        n_val = max(1, n_val)
+    n_val = min(n_val, n - 1)
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
+def masks(names: list[str]) -> dict[str, list[str]]:
+    """The demonstration names of ``mask/train`` and ``mask/valid`` for the demonstrations
+    ``names`` (in ``demo_N`` order)."""
+    train, valid = split_demos(len(names))
+    return {"train": [names[i] for i in train], "valid": [names[i] for i in valid]}
+
+
+def write_masks(f: h5py.File, names: list[str]) -> None:
+    """(Re)write ``/mask`` of an open file for its demonstrations ``names``."""
+    if "mask" in f:
+        del f["mask"]
+    group = f.create_group("mask")
+    for key, chosen in masks(names).items():
+        width = max((len(n) for n in chosen), default=1)
+        group.create_dataset(key, data=np.array(chosen, dtype=f"S{width}"))
+
+
+def write_rewards_and_dones(group: h5py.Group, n: int, success: bool) -> None:
+    rewards, dones = rewards_and_dones(n, success)
+    group.create_dataset("rewards", data=rewards)
+    group.create_dataset("dones", data=dones)
+
+
 # ---------------------------------------------------------------- writing
 
 _COMPRESS = {"static_image", "ego_image", "static_mask", "ego_mask"}
 
 
-def _write_episode(group: h5py.Group, ep: Episode) -> None:
+def _write_episode(group: h5py.Group, ep: Episode, play: bool) -> None:
     obs = group.create_group("obs")
     for key in Episode.OBS_KEYS:
         value = np.asarray(getattr(ep, key))
@@ -192,6 +289,8 @@ def _write_episode(group: h5py.Group, ep: Episode) -> None:
             obs.create_dataset(key, data=value)
     if ep.actions is not None:
         group.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float32))
+    if not play:
+        write_rewards_and_dones(group, len(ep), bool(ep.attrs.get("success", False)))
     group.attrs["num_samples"] = len(ep)
     for k, v in ep.attrs.items():
         group.attrs[k] = (
@@ -199,7 +298,7 @@ def _write_episode(group: h5py.Group, ep: Episode) -> None:
         )
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -369,11 +468,11 @@ class DatasetWriter:
         name = self._next_name(top)
         tmp, final = _atomic_h5(self.parts / f"{top}-{name}.h5")
         with h5py.File(tmp, "w") as f:
-            _write_episode(f.create_group(f"{top}/{name}"), episode)
+            _write_episode(f.create_group(f"{top}/{name}"), episode, play)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, final)
-        _fsync_dir(self.parts)
+        fsync_dir(self.parts)
         self._links[top].append((name, final.name, f"/{top}/{name}", len(episode)))
         self._write_index()
         return name
@@ -389,8 +488,9 @@ class DatasetWriter:
                 for name, part, inner, _ in links:
                     f[f"{top}/{name}"] = h5py.ExternalLink(f"{self.parts.name}/{part}", inner)
             data.attrs["total"] = sum(link[3] for link in self._links["data"])
+            write_masks(f, sorted((link[0] for link in self._links["data"]), key=_episode_number))
         os.replace(tmp, final)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
 
     @property
     def counts(self) -> tuple[int, int]:
@@ -412,7 +512,7 @@ class DatasetWriter:
         parts = sorted(self.parts.glob("*.h5"))
         if len(parts) == 1 and parts[0].name.startswith("base-"):
             os.replace(parts[0], self.path)
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
             shutil.rmtree(self.parts)
             return
         tmp, final = _atomic_h5(self.path)
@@ -424,8 +524,15 @@ class DatasetWriter:
             for top in ("data", "play"):
                 for name in sorted(src[top], key=_episode_number):
                     src.copy(src[f"{top}/{name}"], dst[top], name=name)
+            names = sorted(dst["data"], key=_episode_number)
+            for name in names:  # demonstrations appended to a file older than these fields
+                g = dst[f"data/{name}"]
+                if "rewards" not in g and "dones" not in g:
+                    n = int(g.attrs["num_samples"])
+                    write_rewards_and_dones(g, n, bool(g.attrs.get("success", False)))
+            write_masks(dst, names)
         os.replace(tmp, final)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         shutil.rmtree(self.parts)
 
 
@@ -597,6 +704,7 @@ def check(path: Path) -> list[str]:
                 names[play] = []
         if not names[False] and not problems:
             problems.append(f"{path}: no demonstrations in /data")
+        unreadable: set[str] = set()
         for play in (False, True):
             for name in names[play]:
                 where = f"{'play' if play else 'data'}/{name}"
@@ -605,6 +713,12 @@ def check(path: Path) -> list[str]:
                     problems.extend(_check_group(g, where, shapes, limits, play))
                 except (KeyError, OSError) as exc:
                     problems.append(f"{where}: unreadable ({_first(exc)})")
+                    unreadable.add(name)
+        try:
+            readable = [n for n in names[False] if n not in unreadable]  # reported once
+            problems.extend(_check_robomimic(ds._f, Path(path), readable, unreadable))
+        except (KeyError, OSError) as exc:
+            problems.append(f"{path}: env_args or mask unreadable ({_first(exc)})")
     return problems
 
 
@@ -644,6 +758,7 @@ def _check_group(
             problems.append(f"{where}/{path}: {int(np.sum(~np.isfinite(values)))} NaN/inf values")
         elif key in limits:
             problems.extend(_check_bounds(values, limits[key], f"{where}/{path}"))
+    problems.extend(_check_rewards_and_dones(g, where, lengths, play))
     if lengths and len(set(lengths.values())) > 1:
         detail = ", ".join(f"{k}={v}" for k, v in lengths.items())
         problems.append(f"{where}: lengths disagree ({detail})")
@@ -657,6 +772,92 @@ def _check_group(
         _prompts(g, where)
     except DatasetError as exc:
         problems.append(str(exc))
+    return problems
+
+
+# robomimic's per-step keys: optional (a file older than them has none), checked if there.
+_SPARSE = {"rewards": np.float32, "dones": np.uint8}
+
+
+def _check_rewards_and_dones(
+    g: h5py.Group, where: str, lengths: dict[str, int], play: bool
+) -> list[str]:
+    """Shapes, dtypes and values of a demonstration's ``rewards`` and ``dones``; their
+    lengths join ``lengths`` so that a length that disagrees with the episode's is
+    reported. Play episodes have neither."""
+    present = [k for k in _SPARSE if k in g]
+    if play:
+        return [f"{where}/{k}: a play episode has no {k}" for k in present]
+    if len(present) == 1:
+        missing = next(k for k in _SPARSE if k not in g)
+        return [f"{where}/{missing}: missing ({present[0]} is there; civil-data upgrade adds it)"]
+    problems: list[str] = []
+    for key in present:
+        d = g[key]
+        if d.ndim != 1:
+            problems.append(f"{where}/{key}: shape {d.shape}, expected (T,)")
+            continue
+        lengths[key] = d.shape[0]
+        if d.dtype != _SPARSE[key]:
+            problems.append(f"{where}/{key}: dtype {d.dtype}, expected {np.dtype(_SPARSE[key])}")
+            continue
+        values = d[()]
+        if not np.all((values == 0) | (values == 1)):
+            problems.append(f"{where}/{key}: values other than 0 and 1 (sparse, from success)")
+    return problems
+
+
+def _check_robomimic(f: h5py.File, path: Path, demos: list[str], skip: set[str]) -> list[str]:
+    """``env_args`` and ``/mask``, where the file has them."""
+    masks = mask_problems(f, path, demos, skip) if "mask" in f else []
+    return _env_args_problems(f, path) + masks
+
+
+def _env_args_problems(f: h5py.File, path: Path) -> list[str]:
+    raw = f["data"].attrs.get("env_args")
+    if raw is None:
+        return []
+    try:
+        env = json.loads(raw)
+        ok = isinstance(env, dict) and isinstance(env.get("env_kwargs"), dict)
+        ok = ok and isinstance(env.get("env_name"), str) and env.get("type") in (1, 2, 3)
+    except (TypeError, ValueError):
+        ok = False
+    if ok:
+        return []
+    return [
+        f"{path}: data.attrs['env_args'] is not robomimic's JSON (env_name, type 1-3, env_kwargs)"
+    ]
+
+
+def mask_problems(
+    f: h5py.File, path: Path, demos: list[str], skip: frozenset[str] | set[str] = frozenset()
+) -> list[str]:
+    """What is wrong with ``/mask`` of an open file whose demonstrations are ``demos``
+    (in ``demo_N`` order): it must split them, and nothing else (never play episodes),
+    into ``train`` and ``valid``, each a 1-D array of names as bytes. Names in ``skip``
+    (demonstrations reported unreadable) are left out of the comparison."""
+    if "mask" not in f:
+        return [f"{path}: no /mask group"]
+    problems: list[str] = []
+    chosen: dict[str, list[str]] = {}
+    for key in MASK_KEYS:
+        d = f["mask"].get(key)
+        if not isinstance(d, h5py.Dataset) or d.ndim != 1 or d.dtype.kind != "S":
+            problems.append(f"{path}: mask/{key} missing or not a 1-D array of names (bytes)")
+            continue
+        chosen[key] = [v.decode("utf-8", "replace") for v in d[()]]
+    if problems:
+        return problems
+    both = [n for n in chosen["train"] + chosen["valid"] if n not in skip]
+    if sorted(both, key=_episode_number) != demos:
+        unknown = sorted(set(both) - set(demos))
+        left = sorted(set(demos) - set(both))
+        problems.append(
+            f"{path}: mask/train and mask/valid must name every demonstration once "
+            f"(unknown or play: {unknown[:3]}, in neither: {left[:3]}, "
+            f"named twice: {len(both) - len(set(both))}); civil-data upgrade rewrites them"
+        )
     return problems
 
 
@@ -688,6 +889,21 @@ def _prompts(g: h5py.Group, where: str) -> list[str]:
     return prompts
 
 
+def _robomimic_summary(ds: Dataset, demos: list[h5py.Group]) -> str:
+    f = ds._f
+    missing = [
+        k
+        for k, ok in (("env_args", "env_args" in f["data"].attrs), ("mask", "mask" in f))
+        if not ok
+    ]
+    if any("rewards" not in g for g in demos):
+        missing.append("rewards/dones")
+    if missing:
+        return f"missing {', '.join(missing)} (civil-data upgrade adds them)"
+    sizes = ", ".join(f"{k} {f['mask'][k].shape[0]}" for k in MASK_KEYS if k in f["mask"])
+    return f"env_args, rewards/dones, mask ({sizes})"
+
+
 def info(path: Path) -> str:
     """A human-readable summary of a dataset."""
     with Dataset(path) as ds:
@@ -716,6 +932,7 @@ def _info(ds: Dataset, path: Path) -> str:
         "  cameras " + ", ".join(f"{k} {v.width}x{v.height}" for k, v in m.cameras.items()),
         f"  markers d_b={m.marker_dim} on {', '.join(m.marked)}",
         f"  relevant objects {', '.join(m.relevant)}",
+        "  robomimic's loaders: " + _robomimic_summary(ds, demos),
     ]
     if demos:
         prompts = sorted({p for g in demos for p in _prompts(g, g.name.lstrip("/"))})

@@ -68,7 +68,12 @@ from civil.sim_robot.tasks import (
     load_scenarios,
     sample_scenario,
 )
-from civil.sim_robot.world import EGO_CAMERA, STATIC_CAMERA, static_camera_pose
+from civil.sim_robot.world import (
+    EGO_CAMERA,
+    STATIC_CAMERA,
+    hand_from_ego_camera,
+    static_camera_pose,
+)
 
 log = logging.getLogger(__name__)
 
@@ -289,7 +294,11 @@ def dataset_meta(
                 static_camera_pose().tolist(),
             ),
             "ego": CameraInfo(
-                EGO_CAMERA.width, EGO_CAMERA.height, EGO_CAMERA.intrinsics().tolist(), None
+                EGO_CAMERA.width,
+                EGO_CAMERA.height,
+                EGO_CAMERA.intrinsics().tolist(),
+                None,
+                hand_from_ego_camera().tolist(),
             ),
         },
         marked=marked,

@@ -26,6 +26,7 @@ from civil.dataset.format import (
 )
 
 K = [[100.0, 0, 100], [0, 100.0, 100], [0, 0, 1]]
+MOUNT = [[0.0, -1.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.03], [0.0, 0.0, 0.0, 1.0]]
 
 
 def meta() -> DatasetMeta:
@@ -34,7 +35,7 @@ def meta() -> DatasetMeta:
         frame_rate_hz=10.0,
         cameras={
             "static": CameraInfo(200, 200, K, np.eye(4).tolist()),
-            "ego": CameraInfo(84, 84, K, None),
+            "ego": CameraInfo(84, 84, K, None, MOUNT),
         },
         marked=("red block",),
         relevant=("red block", "light bulb"),
@@ -386,3 +387,13 @@ def test_a_writer_refused_for_its_metadata_leaves_the_lock_free(tmp_path: Path) 
         DatasetWriter(out, other, append=True)
     assert not (tmp_path / "d.hdf5.writer.lock").exists()
     DatasetWriter(out, meta(), append=True).consolidate()
+
+
+def test_a_camera_s_mount_is_checked_and_older_files_have_none() -> None:
+    """The hand camera's mount (hand_from_camera) is a finite 4x4 or null; a camera written
+    before the field (its JSON without it) reads as null."""
+    for bad in ([[1.0, 0.0], [0.0, 1.0]], [[float("nan")] * 4] * 4):
+        with pytest.raises(ValueError, match="hand_from_camera must be null or a finite 4x4"):
+            CameraInfo(84, 84, K, None, bad)
+    old = {"width": 84, "height": 84, "K": K, "world_from_camera": None}
+    assert CameraInfo(**old).hand_from_camera is None

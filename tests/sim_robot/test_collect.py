@@ -257,3 +257,15 @@ def test_a_second_collector_on_one_file_is_refused_while_the_first_writes(
     assert not lock.exists() and check(out) == []
     with Dataset(out) as ds:
         assert len(ds.names()) == 1
+
+
+def test_a_collection_records_the_hand_camera_s_mount(tiny_pick_dataset: Path) -> None:
+    """The ego camera's mount travels with the data (and from there into the model's
+    metadata), the one the simulator renders it from; the static camera has none."""
+    from civil.dataset.format import Dataset
+    from civil.sim_robot.world import hand_from_ego_camera
+
+    with Dataset(tiny_pick_dataset) as ds:
+        cams = ds.meta.cameras
+    np.testing.assert_allclose(cams["ego"].hand_from_camera, hand_from_ego_camera())
+    assert cams["static"].hand_from_camera is None
