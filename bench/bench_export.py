@@ -1,12 +1,22 @@
-"""Latency of the exported models: onnxruntime against torch eager, same inputs, one run.
+"""Latency of the exported models: torch eager against onnxruntime float32 and int8
+(calibrated), onnxruntime's session settings side by side, and one policy tick through
+the runtime's own PolicyRunner with the two encoders in turn or at once. One run.
 
-    python bench/bench_export.py [--runs 50] [--threads 1] [--json]
+    python bench/bench_export.py [--runs 50] [--presets fast,paper] [--calibrate DATA] [--json]
 
 For the fast preset (small CNN, 96x96 / 64x64 inside the graph) and the paper preset
 (ResNet-18 at 200x200 / 84x84), exports an untrained CIVIL model (latency does not depend
-on the weights) as float32 and with int8 encoders, then times one call of each graph with
-batch 1 — what the robot does every frame or policy tick — in onnxruntime and in torch
-eager mode, interleaved. Medians and p99 in ms.
+on the weights) as float32 and with int8 encoders calibrated on DATA's frames (the int8
+parity check is off: the weights are untrained), then times one call of each graph with
+batch 1 — what the robot does every frame or policy tick — interleaved, so that machine
+noise hits every variant alike. Medians and p99 in ms.
+
+Session settings, one changed at a time from the runtime's default (1 intra-op thread,
+all graph optimisations, CPU memory arena on, sequential execution): 2 threads, basic /
+extended / no optimisation, no arena, parallel execution. The tick: both encoders and the
+policy through ``PolicyRunner`` with 1 and 2 threads, the encoders one after the other
+(``encode_static`` then ``encode_ego``, what the loop does today) or at once
+(``encode``: the ego encoder on a second thread).
 """
 
 from __future__ import annotations
@@ -20,7 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from civil.export.onnx_export import FILES, _graphs, export, specs
+from civil.export.onnx_export import FILES, _graphs, export, quantise_model_dir, specs
+from civil.runtime.model_dir import SessionSettings
+from civil.runtime.policy import PolicyRunner
 from civil.trainer.checkpoint import load_checkpoint, save_checkpoint
 from civil.trainer.config import preset
 from civil.trainer.model import CivilModel
@@ -39,6 +51,16 @@ META = {
     "method": "civil",
     "history": 4,
 }
+DEFAULT_DATA = Path.home() / "civil-runs/data/pick/seed0-data.hdf5"
+SETTINGS = {
+    "default (1 thread, all, arena, sequential)": SessionSettings(),
+    "2 threads": SessionSettings(intra_op_threads=2),
+    "optimisation basic": SessionSettings(graph_optimization="basic"),
+    "optimisation extended": SessionSettings(graph_optimization="extended"),
+    "optimisation disabled": SessionSettings(graph_optimization="disabled"),
+    "no memory arena": SessionSettings(mem_arena=False),
+    "parallel execution": SessionSettings(execution_mode="parallel"),
+}
 
 
 def _time(fn, runs: int) -> list[float]:
@@ -51,19 +73,40 @@ def _time(fn, runs: int) -> list[float]:
     return out
 
 
-def bench_preset(name: str, runs: int, threads: int, work: Path) -> dict[str, dict[str, float]]:
-    torch.set_num_threads(threads)
+def _interleaved(fns: dict[str, object], runs: int) -> dict[str, dict[str, float]]:
+    timings: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(5):
+        for k, fn in fns.items():
+            timings[k] += _time(fn, max(1, runs // 5))
+    return {
+        k: {"p50_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))}
+        for k, v in timings.items()
+    }
+
+
+def _session(path: Path, settings: SessionSettings):
+    import onnxruntime as ort  # noqa: PLC0415
+
+    return ort.InferenceSession(
+        str(path), sess_options=settings.options(), providers=["CPUExecutionProvider"]
+    )
+
+
+def bench_preset(name: str, runs: int, data: Path, work: Path) -> dict[str, dict]:
+    torch.set_num_threads(1)
     cfg = preset(name, "civil")
     model = CivilModel(cfg.model, with_causal=True).eval()
     ckpt = work / f"{name}.pt"
     save_checkpoint(ckpt, model, cfg, META, {})
-    export(ckpt, work / f"{name}-float")
-    export(ckpt, work / f"{name}-int8", int8=True)
+    dirs = {"float32": work / f"{name}-float", "int8": work / f"{name}-int8"}
+    export(ckpt, dirs["float32"])
+    q = quantise_model_dir(dirs["float32"], dirs["int8"], data, tolerance=1e9)
     ck = load_checkpoint(ckpt)
     graphs = _graphs(ck)
     sp = specs(ck)
     rng = np.random.default_rng(0)
-    results = {}
+    engines: dict[str, dict] = {}
+    settings_rows: dict[str, dict] = {}
     for role, module in graphs.items():
         ins = sp[role][0]
         example = tuple(
@@ -74,48 +117,74 @@ def bench_preset(name: str, runs: int, threads: int, work: Path) -> dict[str, di
         )
         feeds = {t.name: a for t, a in zip(ins, example, strict=True)}
         args = tuple(torch.from_numpy(a) for a in example)
-        sessions = {
-            "onnxruntime float32": _ort_threads(work / f"{name}-float" / FILES[role], threads)
-        }
-        if role != "policy":
-            sessions["onnxruntime int8"] = _ort_threads(
-                work / f"{name}-int8" / FILES[role], threads
-            )
 
         def eager(m=module, a=args) -> None:
             with torch.inference_mode():
                 m(*a)
 
-        timings = {"torch eager float32": []} | {k: [] for k in sessions}
-        for _ in range(5):  # interleave, so that machine noise hits every variant alike
-            timings["torch eager float32"] += _time(eager, runs // 5)
-            for k, s in sessions.items():
-                timings[k] += _time(lambda s=s, f=feeds: s.run(None, f), runs // 5)
-        for k, v in timings.items():
-            results[f"{role} / {k}"] = {
-                "p50_ms": float(np.median(v)),
-                "p99_ms": float(np.percentile(v, 99)),
-            }
-        base = np.median(timings["torch eager float32"])
-        results[f"{role} / onnxruntime float32"]["speedup_vs_torch"] = float(
-            base / np.median(timings["onnxruntime float32"])
-        )
-        if role != "policy":
-            results[f"{role} / onnxruntime int8"]["speedup_vs_torch"] = float(
-                base / np.median(timings["onnxruntime int8"])
+        precisions = ("float32",) if role == "policy" else ("float32", "int8")
+        fns: dict[str, object] = {"torch eager float32": eager}
+        for prec in precisions:
+            s = _session(dirs[prec] / FILES[role], SessionSettings())
+            fns[f"onnxruntime {prec}"] = lambda s=s, f=feeds: s.run(None, f)
+        rows = _interleaved(fns, runs)
+        base = rows["torch eager float32"]["p50_ms"]
+        for prec in precisions:
+            rows[f"onnxruntime {prec}"]["speedup_vs_torch"] = (
+                base / rows[f"onnxruntime {prec}"]["p50_ms"]
             )
-    return results
+        engines |= {f"{role} / {k}": v for k, v in rows.items()}
+        for prec in precisions:
+            fns = {}
+            for label, st in SETTINGS.items():
+                s = _session(dirs[prec] / FILES[role], st)
+                fns[label] = lambda s=s, f=feeds: s.run(None, f)
+            rows = _interleaved(fns, runs)
+            settings_rows |= {f"{role} {prec} / {k}": v for k, v in rows.items()}
+    return {
+        "engines": engines,
+        "settings": settings_rows,
+        "tick": bench_tick(dirs, runs),
+        "int8_report": q.int8,
+    }
 
 
-def _ort_threads(path: Path, threads: int):
-    import onnxruntime as ort  # noqa: PLC0415
+def bench_tick(dirs: dict[str, Path], runs: int) -> dict[str, dict[str, float]]:
+    """One policy tick with two new frames, through PolicyRunner: encoders, push, act."""
+    rng = np.random.default_rng(1)
+    static = rng.integers(0, 256, (200, 200, 3), dtype=np.uint8)
+    ego = rng.integers(0, 256, (84, 84, 3), dtype=np.uint8)
+    state = np.zeros(8, np.float32)
+    runners, fns = [], {}
+    for prec, d in dirs.items():
+        for threads in (1, 2):
+            r = PolicyRunner(d, settings=SessionSettings(intra_op_threads=threads))
+            runners.append(r)
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+            def in_turn(r=r) -> None:
+                r.push(state, r.encode_static(static), r.encode_ego(ego))
+                r.act()
+
+            def at_once(r=r) -> None:
+                s, e = r.encode(static, ego)
+                r.push(state, s, e)
+                r.act()
+
+            fns[f"{prec} / {threads} thread(s) / encoders in turn"] = in_turn
+            fns[f"{prec} / {threads} thread(s) / encoders at once"] = at_once
+    try:
+        return _interleaved(fns, runs)
+    finally:
+        for r in runners:
+            r.close()
+
+
+def _table(title: str, rows: dict[str, dict[str, float]], name: str) -> None:
+    print(f"\n{title}")
+    print(f"{'preset':<7}{'graph / variant':<66}{'p50 ms':>9}{'p99 ms':>9}{'vs torch':>10}")
+    for k, v in rows.items():
+        speed = f"{v['speedup_vs_torch']:.2f}x" if "speedup_vs_torch" in v else ""
+        print(f"{name:<7}{k:<66}{v['p50_ms']:>9.2f}{v['p99_ms']:>9.2f}{speed:>10}")
 
 
 def main() -> None:
@@ -123,20 +192,22 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--runs", type=int, default=50)
-    p.add_argument("--threads", type=int, default=1, help="intra-op threads for both engines")
+    p.add_argument("--presets", default="fast,paper", help="comma-separated: fast, paper")
+    p.add_argument(
+        "--calibrate", type=Path, default=DEFAULT_DATA, help="dataset for the int8 calibration"
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in ("fast", "paper"):
-            out[name] = bench_preset(name, args.runs, args.threads, Path(tmp))
-    print(f"{'preset':<7}{'graph / engine':<44}{'p50 ms':>9}{'p99 ms':>9}{'vs torch':>10}")
-    for name, rows in out.items():
-        for k, v in rows.items():
-            speed = f"{v['speedup_vs_torch']:.2f}x" if "speedup_vs_torch" in v else ""
-            print(f"{name:<7}{k:<44}{v['p50_ms']:>9.2f}{v['p99_ms']:>9.2f}{speed:>10}")
+        for name in args.presets.split(","):
+            out[name] = bench_preset(name, args.runs, args.calibrate, Path(tmp))
+    for name, res in out.items():
+        _table("engines (default session settings)", res["engines"], name)
+        _table("onnxruntime session settings", res["settings"], name)
+        _table("one tick through PolicyRunner (2 new frames + policy)", res["tick"], name)
     if args.json:
-        print(json.dumps({"threads": args.threads, "runs": args.runs, "results": out}))
+        print(json.dumps({"runs": args.runs, "calibrate": str(args.calibrate), "results": out}))
 
 
 if __name__ == "__main__":

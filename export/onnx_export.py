@@ -25,6 +25,7 @@ import shutil
 import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,14 @@ import torch
 from torch import nn
 
 from civil.common.digest import sha256_file
+from civil.export.quantise import (
+    INT8_ACTION_TOLERANCE_RAD_S,
+    PRECISION_FLOAT,
+    PRECISION_INT8,
+    CalibrationError,
+    load_calibration,
+    quantise_dir,
+)
 from civil.runtime import __version__
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import (
@@ -42,6 +51,7 @@ from civil.runtime.model_dir import (
     ROLES,
     GraphSpec,
     ModelDirError,
+    ModelMeta,
     TensorSpec,
     canonical,
     verify,
@@ -104,6 +114,7 @@ class ExportReport:
     out: Path
     parity_max_abs: dict[str, float] = field(default_factory=dict)
     int8: dict[str, float] = field(default_factory=dict)
+    precision: str = PRECISION_FLOAT
     seconds: float = 0.0
 
 
@@ -137,7 +148,9 @@ def specs(ck: Checkpoint) -> dict[str, tuple[tuple[TensorSpec, ...], tuple[Tenso
     }
 
 
-def common_meta(ck: Checkpoint, int8: bool) -> dict[str, Any]:
+def common_meta(
+    ck: Checkpoint, precision: str = PRECISION_FLOAT, calibration: dict[str, Any] | None = None
+) -> dict[str, Any]:
     m, cfg = ck.model, ck.model.cfg
     return {
         "format_version": MODEL_FORMAT,
@@ -175,7 +188,8 @@ def common_meta(ck: Checkpoint, int8: bool) -> dict[str, Any]:
         "franka_limits": FRANKA.to_json(),
         "state_names": [f"q{i}" for i in range(1, 8)] + ["gripper_width"],
         "action_names": [f"dq{i}" for i in range(1, 8)] + ["gripper"],
-        "int8_encoders": int8,
+        "precision": precision,  # of the encoders; the policy graph is always float32
+        "calibration": calibration,  # int8: the data the ranges came from (quantise.py)
         "opset": OPSET,
         "parity_tolerance": PARITY_TOLERANCE,
     }
@@ -343,20 +357,39 @@ def _prepare_out(out: Path) -> None:
             )
 
 
-def export(
-    checkpoint: Path, out: Path, int8: bool = False, parity_examples: int = 4, seed: int = 0
-) -> ExportReport:
-    """Write the model directory ``out`` from ``checkpoint``; atomic: on any failure
-    nothing is left behind, and a previous export in ``out`` stays as it was."""
-    t0 = time.perf_counter()
-    checkpoint, out = Path(checkpoint), Path(out)
-    _prepare_out(out)
-    ck = load_checkpoint(checkpoint)
-    check_meta(ck, checkpoint)
-    rng = np.random.default_rng(seed)
-    sp = specs(ck)
-    graphs = _graphs(ck)
-    report = ExportReport(out=out)
+def _calibration_source(ck: Checkpoint, calibrate: Path | None) -> Path:
+    if calibrate is not None:
+        return Path(calibrate)
+    data = Path(str(ck.meta.get("dataset", "")))
+    if not data.is_file():
+        raise ExportError(
+            "int8 needs calibration frames: give --calibrate DATA.hdf5 (the checkpoint's "
+            f"own dataset {str(data)!r} is not at hand)"
+        )
+    return data
+
+
+@contextlib.contextmanager
+def _staged(out: Path, what: str) -> Iterator[Path]:
+    """A temporary directory beside ``out`` to write a model directory into; swapped in
+    for ``out`` when the block ends, removed (``out`` untouched) when it raises. A failed
+    self-check or calibration becomes an :class:`ExportError` naming ``what``."""
+    tmp = _temp_dir(out)
+    try:
+        yield tmp
+        _swap_in(tmp, out)
+    except ModelDirError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(f"{what} failed its own check: {exc}") from None
+    except CalibrationError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(str(exc)) from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _temp_dir(out: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     # mkdtemp makes the directory 0700; the model directory is read by other users (the
@@ -364,7 +397,45 @@ def export(
     umask = os.umask(0o022)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)
-    try:
+    return tmp
+
+
+def _write_meta(tmp: Path, common: dict[str, Any], sp: dict, report: dict[str, Any]) -> None:
+    """Stamp every graph with ``common``, write the JSON with their hashes, check it all."""
+    graphs_json = {}
+    for role in ROLES:
+        path = tmp / FILES[role]
+        _stamp(path, role, common)
+        ins, outs = sp[role]
+        graphs_json[role] = GraphSpec(FILES[role], sha256_file(path), ins, outs).to_json()
+    doc = {"common": common, "graphs": graphs_json, "report": report}
+    (tmp / META_FILE).write_text(json.dumps(doc, indent=1))
+    verify(tmp)  # the runtime's own check, before the directory appears
+
+
+def export(
+    checkpoint: Path,
+    out: Path,
+    int8: bool = False,
+    calibrate: Path | None = None,
+    parity_examples: int = 4,
+    seed: int = 0,
+) -> ExportReport:
+    """Write the model directory ``out`` from ``checkpoint``; atomic: on any failure
+    nothing is left behind, and a previous export in ``out`` stays as it was. With
+    ``int8`` the encoders are quantised, calibrated on ``calibrate`` (a civil dataset;
+    default: the checkpoint's own), and must pass the int8 parity check (quantise.py)."""
+    t0 = time.perf_counter()
+    checkpoint, out = Path(checkpoint), Path(out)
+    _prepare_out(out)
+    ck = load_checkpoint(checkpoint)
+    check_meta(ck, checkpoint)
+    data = _calibration_source(ck, calibrate) if int8 else None
+    rng = np.random.default_rng(seed)
+    sp = specs(ck)
+    graphs = _graphs(ck)
+    report = ExportReport(out=out)
+    with _staged(out, "the exported directory") as tmp:
         parity_inputs = _parity_inputs(ck, sp, parity_examples, rng)
         for role, module in graphs.items():
             ins, outs = sp[role]
@@ -383,33 +454,23 @@ def export(
                     raise ExportError(
                         f"parity check failed: {role} output {name} differs from torch by {err:.3g} (> {PARITY_TOLERANCE})"
                     )
-        if int8:
-            report.int8 = _quantise(tmp, ck, sp, parity_inputs, graphs)
-        common = common_meta(ck, int8)
-        graphs_json = {}
-        for role in ROLES:
-            path = tmp / FILES[role]
-            _stamp(path, role, common)
-            ins, outs = sp[role]
-            graphs_json[role] = GraphSpec(FILES[role], sha256_file(path), ins, outs).to_json()
-        doc = {
-            "common": common,
-            "graphs": graphs_json,
-            "report": {
+        calibration = None
+        if data is not None:
+            cams = ck.meta["cameras"]
+            calib = load_calibration(data, _camera(cams["static"]), _camera(cams["ego"]))
+            calibration, report.int8 = quantise_dir(tmp, calib, ck.model.cfg.window)
+            report.precision = PRECISION_INT8
+        common = common_meta(ck, report.precision, calibration)
+        _write_meta(
+            tmp,
+            common,
+            sp,
+            {
                 "parity_max_abs": report.parity_max_abs,
                 "int8": report.int8,
                 "source_checkpoint": str(checkpoint),
             },
-        }
-        (tmp / META_FILE).write_text(json.dumps(doc, indent=1))
-        verify(tmp)  # the runtime's own check, before the directory appears
-        _swap_in(tmp, out)
-    except ModelDirError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise ExportError(f"the exported directory failed its own check: {exc}") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        )
     report.seconds = time.perf_counter() - t0
     return report
 
@@ -424,97 +485,49 @@ def _swap_in(tmp: Path, out: Path) -> None:
         tmp.rename(out)
 
 
-def _quantise(
-    tmp: Path, ck: Checkpoint, sp: dict, inputs: dict, graphs: dict[str, nn.Module]
-) -> dict[str, float]:
-    """Static QDQ int8 quantisation of both encoders, calibrated on the parity frames;
-    reports the action error against the float graphs and the encoder speed-up."""
-    from onnxruntime.quantization import (  # noqa: PLC0415
-        CalibrationDataReader,
-        QuantFormat,
-        QuantType,
-        quantize_static,
-    )
-    from onnxruntime.quantization.shape_inference import quant_pre_process  # noqa: PLC0415
+def _camera(info: dict[str, Any]) -> Any:
+    from civil.runtime.model_dir import CameraMeta  # noqa: PLC0415
 
-    class Reader(CalibrationDataReader):
-        def __init__(self, name: str, batches: list[tuple[np.ndarray, ...]]) -> None:
-            self._it = iter([{name: b[0]} for b in batches])
-
-        def get_next(self) -> dict[str, np.ndarray] | None:
-            return next(self._it, None)
-
-    float_sessions = {r: _ort(tmp / FILES[r]) for r in ("static_encoder", "ego_encoder")}
-    stats: dict[str, float] = {}
-    for role in ("static_encoder", "ego_encoder"):
-        path = tmp / FILES[role]
-        pre = path.with_suffix(".pre.onnx")
-        q = path.with_suffix(".int8.onnx")
-        with (
-            contextlib.redirect_stdout(io.StringIO()),
-            warnings.catch_warnings(),
-            _quiet_root_logger(),
-        ):
-            warnings.simplefilter("ignore")
-            quant_pre_process(str(path), str(pre))
-            quantize_static(
-                str(pre),
-                str(q),
-                Reader("image", inputs[role]),
-                quant_format=QuantFormat.QDQ,
-                per_channel=True,
-                activation_type=QuantType.QUInt8,
-                weight_type=QuantType.QInt8,
-            )
-        pre.unlink()
-        stats[f"{role}_float_ms"] = _latency(float_sessions[role], inputs[role][0])
-        stats[f"{role}_int8_ms"] = _latency(_ort(q), inputs[role][0])
-        q.replace(path)
-    # Action error of the whole pipeline: int8 encoders + policy against all-float.
-    int8_sessions = {r: _ort(tmp / FILES[r]) for r in ("static_encoder", "ego_encoder")}
-    policy = _ort(tmp / FILES["policy"])
-    t = ck.model.cfg.window
-    errors = []
-    for (s,), (e,) in zip(inputs["static_encoder"], inputs["ego_encoder"], strict=True):
-        acts = []
-        for sessions in (float_sessions, int8_sessions):
-            ex, im, _ = sessions["static_encoder"].run(None, {"image": s})
-            (eg,) = sessions["ego_encoder"].run(None, {"image": e})
-            state = np.tile(np.asarray(ck.model.state_mean, dtype=np.float32), (1, t, 1))
-            feeds = {
-                "state": state,
-                "explicit": np.repeat(ex[:, None], t, 1),
-                "static": np.repeat(im[:, None], t, 1),
-                "ego": np.repeat(eg[:, None], t, 1),
-            }
-            acts.append(policy.run(None, feeds)[0])
-        errors.append(float(np.max(np.abs(acts[0][:, :7] - acts[1][:, :7]))))
-    stats["action_max_abs_error_rad_s"] = max(errors)
-    stats["static_encoder_speedup"] = (
-        stats["static_encoder_float_ms"] / stats["static_encoder_int8_ms"]
-    )
-    stats["ego_encoder_speedup"] = stats["ego_encoder_float_ms"] / stats["ego_encoder_int8_ms"]
-    return stats
+    return CameraMeta(int(info["width"]), int(info["height"]), info["K"], None)
 
 
-@contextlib.contextmanager
-def _quiet_root_logger() -> Any:
-    """onnxruntime's quantiser logs harmless per-tensor warnings on the root logger."""
-    root = logging.getLogger()
-    level = root.level
-    root.setLevel(logging.ERROR)
+def quantise_model_dir(
+    source: Path, out: Path, calibrate: Path, tolerance: float = INT8_ACTION_TOLERANCE_RAD_S
+) -> ExportReport:
+    """An int8 model directory ``out`` from a float32 one (no checkpoint needed: the
+    shipped model's is not kept). The policy and its metadata are kept; the encoders are
+    quantised and calibrated on ``calibrate``; atomic like :func:`export`."""
+    t0 = time.perf_counter()
+    source, out = Path(source), Path(out)
+    if source.resolve() == out.resolve():
+        raise ExportError(f"{out}: write the int8 model beside its float32 source, not over it")
+    _prepare_out(out)
     try:
-        yield
-    finally:
-        root.setLevel(level)
-
-
-def _latency(sess: Any, example: tuple[np.ndarray, ...], n: int = 30) -> float:
-    feeds = {i.name: a for i, a in zip(sess.get_inputs(), example, strict=True)}
-    sess.run(None, feeds)
-    times = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        sess.run(None, feeds)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+        meta: ModelMeta = verify(source)[0]
+    except ModelDirError as exc:
+        raise ExportError(f"source model refused: {exc}") from None
+    if meta.precision != PRECISION_FLOAT:
+        raise ExportError(f"{source}: its encoders are {meta.precision}; quantise a float32 model")
+    report = ExportReport(out=out, precision=PRECISION_INT8)
+    with _staged(out, "the int8 directory") as tmp:
+        for role, spec in meta.graphs.items():
+            if spec.external_data:
+                raise ExportError(f"{source}: graphs with external data are not quantised here")
+            shutil.copyfile(source / spec.file, tmp / FILES[role])
+        calib = load_calibration(calibrate, meta.camera("static"), meta.camera("ego"))
+        calibration, report.int8 = quantise_dir(tmp, calib, meta.window, tolerance)
+        common = {**meta.common, "precision": PRECISION_INT8, "calibration": calibration}
+        common.pop("int8_encoders", None)  # format 1's boolean, replaced by precision
+        sp = {r: (g.inputs, g.outputs) for r, g in meta.graphs.items()}
+        _write_meta(
+            tmp,
+            common,
+            sp,
+            {
+                "int8": report.int8,
+                "float_source": str(source),
+                "float_source_sha256": {r: g.sha256 for r, g in meta.graphs.items()},
+            },
+        )
+    report.seconds = time.perf_counter() - t0
+    return report

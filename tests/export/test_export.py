@@ -107,7 +107,7 @@ def _check(directory: Path) -> subprocess.CompletedProcess:
 def test_check_passes_a_good_directory(exported: Path) -> None:
     r = _check(exported)
     assert r.returncode == 0, r.stderr
-    assert "ok (civil, pick, 10 Hz, history 4)" in r.stdout
+    assert "ok (civil, pick, 10 Hz, history 4, float32)" in r.stdout
 
 
 def test_check_catches_a_deleted_file(exported: Path) -> None:
@@ -144,15 +144,6 @@ def test_check_catches_an_altered_file(exported: Path) -> None:
     path.write_bytes(bytes(data))
     with pytest.raises(ModelDirError, match="SHA-256"):
         verify(exported)
-
-
-def test_int8_reports_action_error_and_speed(tmp_path: Path) -> None:
-    ck = make_checkpoint(tmp_path / "model.pt", "bc", "small_cnn")
-    report = export(ck, tmp_path / "q", int8=True)
-    for key in ("action_max_abs_error_rad_s", "static_encoder_speedup", "ego_encoder_speedup"):
-        assert np.isfinite(report.int8[key])
-    meta, _ = verify(tmp_path / "q")
-    assert meta.common["int8_encoders"] is True
 
 
 def _leftovers(parent: Path) -> list[str]:
