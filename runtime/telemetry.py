@@ -9,6 +9,10 @@ without a display), ``serve`` starts a gRPC server on 127.0.0.1:9876 (another ad
 only when asked for: ``--rerun-bind``; from a laptop, tunnel it:
 ``ssh -L 9876:localhost:9876 ROBOT``, then ``rerun rerun+http://localhost:9876/proxy``),
 ``save:PATH`` writes a .rrd file, ``off`` does nothing.
+
+Camera images go out JPEG-compressed unless ``raw_images`` (``--rerun-raw-images``) is set,
+and rows are batched into chunks of up to a second (:data:`BATCH_FLUSH_S`). Every wait on the SDK is bounded: a viewer
+that is gone costs the recording, never the run's end (:meth:`Telemetry.close`).
 """
 
 from __future__ import annotations
@@ -19,26 +23,57 @@ import logging
 import os
 import queue
 import shutil
+import socket
+import subprocess
 import sys
 import tempfile
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from civil.runtime.protocol import Keys, SceneState
+from civil.runtime.transport import Latest
+
 log = logging.getLogger(__name__)
 
 TIMELINE = "time"  # seconds since the run started
 TICK = "tick"  # policy tick number, counted over the whole run
+EPISODE_TICK = "episode_tick"  # policy tick number within the episode, 0 at its reset
 EPISODE = "episode"  # the driver's episode number, set by each episode's events
 # The robot's base frame in the URDF. The model's "world" (where its fixed cameras stand,
 # world_from_camera) is the robot's base frame: the simulator stands the base at the origin.
 BASE_FRAME = "panda_link0"
 STATIC_CAMERA_FRAME = "static_camera"
 STATIC_IMAGE_FRAME = "static_camera/image"
+# The hand camera hangs from the hand link at the mount the model's metadata gives
+# (``hand_from_camera``, recorded with the demonstrations). A model exported before the
+# field has none: it was trained in civil-sim, whose mount this is (sim_robot/world.py,
+# hand_from_ego_camera; tests/runtime/test_telemetry.py checks the two agree), in the hand
+# frame, camera axes OpenCV's (x right, y down, z forward).
+HAND_FRAME = "panda_hand"
+HAND_CAMERA_FRAME = "hand_camera"
+HAND_IMAGE_FRAME = "hand_camera/image"
+HAND_FROM_EGO_CAMERA = np.array(
+    [[0.0, -1.0, 0.0, 0.05], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.03], [0.0, 0.0, 0.0, 1.0]]
+)
+FINGER_LIMIT_M = (
+    0.04  # panda_finger_joint1/2's upper limit in panda.urdf; each finger is half the width
+)
 QUEUE_SIZE = 256
+# Rows are batched into a chunk per entity for this long or this many bytes (Rerun's default,
+# 200 ms, made some 640 chunks of one short episode): a live viewer lags by up to this much.
+BATCH_FLUSH_S = 1.0
+BATCH_FLUSH_BYTES = 8 << 20
+VIEWER_START_S = 10.0  # how long --rerun spawn waits for the viewer to listen
+# A scene object's pose is logged again only once it moved by more than this (m, and
+# quaternion components): logging one costs some 0.3 ms of the telemetry thread, and most
+# objects stand still while one is carried.
+SCENE_MOVE_M = 1e-3
+SCENE_TURN = 1e-3
 FRANKA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 
@@ -56,6 +91,12 @@ class TelemetrySettings:
     # (``--rerun-bind 0.0.0.0``): the stream carries the robot's state and camera images,
     # and Rerun's server has no authentication.
     bind: str = "127.0.0.1"
+    raw_images: bool = False  # keep camera images raw (some 15x the bytes) instead of JPEG
+    jpeg_quality: int = 85
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.jpeg_quality <= 100:
+            raise TelemetryError(f"jpeg_quality must be from 1 to 100, got {self.jpeg_quality}")
 
     def check(self) -> None:
         """Refuse, before anything starts, what cannot work here: ``spawn`` without the
@@ -101,6 +142,50 @@ class Tick:
     deadline_missed: bool = False
     static_image: np.ndarray | None = None  # only when a new frame arrived
     ego_image: np.ndarray | None = None
+    episode_tick: int = -1  # tick within the episode (from 1); -1: not known
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """One object of a scenario's scene, as the reset reply states it (m, rad, world frame =
+    the robot's base frame)."""
+
+    name: str
+    shape: str  # box | sphere | cylinder
+    size: tuple[
+        float, float, float
+    ]  # box: edges; sphere: (diameter, -, -); cylinder: (diameter, -, height)
+    position: tuple[float, float, float]
+    yaw: float = 0.0
+    rgba: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 1.0)
+
+
+@dataclass
+class EpisodeReset:
+    """What the robot was reset to: the scene's objects at their initial poses, and the
+    marked objects' names (their true markers sit at the objects' origins)."""
+
+    time: float
+    episode: int
+    objects: list[SceneObject] = field(default_factory=list)
+    marked: tuple[str, ...] = ()
+
+    @classmethod
+    def of(cls, time: float, episode: int, scenario: dict[str, Any]) -> EpisodeReset:
+        """From a reset reply's scenario (``civil.runtime.app.scenario_of``; {} for a
+        driver that sends none): its objects and the names it marks."""
+        marked = scenario.get("marked")
+        names = tuple(m for m in marked if isinstance(m, str)) if isinstance(marked, list) else ()
+        return cls(time, episode, scene_objects(scenario), names)
+
+
+@dataclass
+class ScenePoses:
+    """Where a simulator says its scene's objects are now (SCENE_STATE): they move the
+    objects of the last :class:`EpisodeReset` and their true markers. Display only."""
+
+    time: float  # s since start, at receipt
+    state: SceneState
 
 
 @dataclass
@@ -110,6 +195,45 @@ class Event:
     level: str = "INFO"
     episode: int = -1
     success: bool | None = None
+
+
+def _numbers(value: Any, n: int) -> tuple[float, ...] | None:
+    if not (isinstance(value, list) and len(value) == n):
+        return None
+    if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+        return None
+    out = tuple(float(v) for v in value)
+    return out if all(np.isfinite(out)) else None
+
+
+def scene_objects(scenario: dict[str, Any]) -> list[SceneObject]:
+    """The objects of a reset reply's scenario (``{"scene": {"objects": [...]}}``, see
+    sim_robot/scene.py), skipping any the runtime cannot draw; none for another driver's
+    reply. Only for display: the runtime never acts on these."""
+    scene = scenario.get("scene")
+    items = scene.get("objects") if isinstance(scene, dict) else None
+    out = []
+    for o in items if isinstance(items, list) else []:
+        if not isinstance(o, dict) or not isinstance(o.get("name"), str):
+            continue
+        size, pos = _numbers(o.get("size"), 3), _numbers(o.get("position"), 3)
+        rgba = _numbers(o.get("rgba"), 4) or (0.5, 0.5, 0.5, 1.0)
+        yaw = o.get("yaw", 0.0)
+        if (
+            o.get("shape") not in ("box", "sphere", "cylinder")
+            or size is None
+            or pos is None
+            or not (isinstance(yaw, int | float) and np.isfinite(yaw))
+        ):
+            continue
+        out.append(SceneObject(o["name"], o["shape"], size, pos, float(yaw), rgba))
+    return out
+
+
+def finger_position(gripper_width: float) -> float:
+    """Each finger joint's position (m) for a gripper width, inside the URDF's limits: a
+    measured width a hair outside them would otherwise warn on every tick."""
+    return min(max(gripper_width / 2, 0.0), FINGER_LIMIT_M)
 
 
 def franka_urdf() -> Path | None:
@@ -133,18 +257,84 @@ def load_urdf_tree(rr: Any, urdf: Path, entity_path_prefix: str) -> Any:
         return rr.urdf.UrdfTree.from_file_path(copy, entity_path_prefix=entity_path_prefix)
 
 
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def spawn_viewer(port: int, timeout: float = VIEWER_START_S) -> None:
+    """Start the Rerun viewer (``rerun`` on PATH) listening on ``port``, unless one already
+    listens there, and wait until it does. The SDK's own spawn waits without end for a
+    viewer that starts but never listens (no usable display): this one gives up after
+    ``timeout`` s, stops the viewer it started, and says so in one line."""
+    if _listening(port):
+        return
+    viewer = shutil.which("rerun")
+    if viewer is None:
+        raise TelemetryError("--rerun spawn needs the Rerun viewer `rerun` on PATH")
+    proc = subprocess.Popen(
+        [viewer, "--port", str(port), "--memory-limit", "75%", "--expect-data-soon"],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # the viewer outlives the run, and Ctrl-C in it
+        env={**os.environ, "RERUN_APP_ONLY": "true"},
+    )
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if _listening(port):
+            return
+        if proc.poll() is not None:
+            raise TelemetryError(
+                f"--rerun spawn: the Rerun viewer exited ({proc.returncode}) before it listened; "
+                "use --rerun serve or --rerun save:PATH"
+            )
+        time.sleep(0.1)
+    proc.kill()
+    proc.wait()
+    raise TelemetryError(
+        f"--rerun spawn: the Rerun viewer did not listen on port {port} within {timeout:.0f} s "
+        "(no usable display?); use --rerun serve or --rerun save:PATH"
+    )
+
+
+def _entity_name(name: str) -> str:
+    """An object's name as one entity path part ("red block" -> "red_block")."""
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "object"
+
+
 class Telemetry:
+    """``static_K``/``static_pose``: the static camera's intrinsics (px) and its pose in the
+    robot's base frame; ``ego_K``: the hand camera's intrinsics, ``ego_mount`` its pose in
+    the hand's frame (None: :data:`HAND_FROM_EGO_CAMERA`, the simulator's). Each K None
+    leaves that camera out of the 3D view."""
+
     def __init__(
         self,
         settings: TelemetrySettings,
         static_K: np.ndarray | None,
         static_pose: np.ndarray | None,
         application: str = "civil",
+        ego_K: np.ndarray | None = None,
+        ego_mount: np.ndarray | None = None,
     ) -> None:
         self.settings = settings
+        self._ego_mount = HAND_FROM_EGO_CAMERA if ego_mount is None else np.asarray(ego_mount)
         self.dropped = 0
         self.sent = 0
-        self._queue: queue.Queue[Tick | Event | None] = queue.Queue(maxsize=QUEUE_SIZE)
+        # The telemetry thread's CPU time (s) spent on ticks, and their number: what one
+        # tick costs beside the control loop (the SDK's own threads not counted).
+        self.tick_cpu_s = 0.0
+        self.ticks_logged = 0
+        # False when close() could not hand everything to the sink in time (no viewer).
+        self.delivered = True
+        # Scene poses that were not drawn: of another episode than the last reset's, or of
+        # an object that reset did not name.
+        self.scene_poses_ignored = 0
+        self._queue: queue.Queue[Tick | Event | EpisodeReset | ScenePoses | None] = queue.Queue(
+            maxsize=QUEUE_SIZE
+        )
         self._thread: threading.Thread | None = None
         self._rr: Any = None
         if settings.mode == "off":
@@ -152,12 +342,20 @@ class Telemetry:
         import rerun as rr  # noqa: PLC0415
 
         self._rr = rr
-        self._rec = rr.RecordingStream(application)
+        self._rec = rr.RecordingStream(
+            application,
+            batcher_config=rr.ChunkBatcherConfig(
+                flush_tick=BATCH_FLUSH_S, flush_num_bytes=BATCH_FLUSH_BYTES
+            ),
+        )
         if settings.mode == "spawn":
             settings.check()
-            self._rec.spawn()
+            spawn_viewer(settings.grpc_port)
+            self._rec.connect_grpc(f"rerun+http://127.0.0.1:{settings.grpc_port}/proxy")
         elif settings.mode == "serve":
-            sink = rr.GrpcServerSink(bind_ip=settings.bind, port=settings.grpc_port)
+            # RelayServerSink from Rerun 0.47 on; GrpcServerSink before (an alias since).
+            server = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+            sink = server(bind_ip=settings.bind, port=settings.grpc_port)
             self._rec.set_sinks(sink)
             url = sink.uri() if callable(sink.uri) else sink.uri
             log.warning("Rerun: connect a viewer with `rerun %s`", url)
@@ -167,12 +365,31 @@ class Telemetry:
             self._rec.save(str(settings.path))
         self._send_blueprint()
         self._log_static(static_K, static_pose)
+        if ego_K is not None:
+            self._log_hand_camera(np.asarray(ego_K))
         self._thread = threading.Thread(target=self._run, name="civil-telemetry", daemon=True)
         self._thread.start()
 
     # ------------------------------------------------------------ control side (never blocks)
 
-    def put(self, item: Tick | Event) -> None:
+    @property
+    def enabled(self) -> bool:
+        """Whether anything is recorded (``--rerun`` other than ``off``)."""
+        return self._rr is not None
+
+    def follow_scene(self, session: Any, keys: Keys, t0: float) -> Latest[SceneState] | None:
+        """Subscribe to the driver's SCENE_STATE and show each as :class:`ScenePoses` at its
+        time since ``t0`` (monotonic s): the simulator's object poses, for the 3D view
+        only. None where nothing is recorded; the caller closes what it returns."""
+        if not self.enabled:
+            return None
+
+        def show(state: SceneState) -> None:
+            self.put(ScenePoses(time.monotonic() - t0, state))
+
+        return Latest(session, keys.scene, SceneState.decode, on_message=show)
+
+    def put(self, item: Tick | Event | EpisodeReset | ScenePoses) -> None:
         if self._rr is None:
             return
         try:
@@ -180,15 +397,36 @@ class Telemetry:
         except queue.Full:
             self.dropped += 1
 
-    def close(self, timeout: float = 5.0) -> None:
+    def close(self, timeout: float = 1.0) -> None:
+        """Log what is queued and hand it to the sink, waiting at most about ``timeout`` s
+        for each of the thread and the sink. A sink that cannot take it (a viewer that never
+        connected or went away) is left as it is: ``delivered`` turns False, and the SDK's
+        own wait at exit is the caller's to skip (cli.run_command)."""
         if self._thread is None:
             return
-        with contextlib.suppress(queue.Full):
-            self._queue.put(None, timeout=timeout)
+        while True:  # the queue may be full: what does not fit in the time is dropped
+            try:
+                self._queue.put_nowait(None)
+                break
+            except queue.Full:
+                with contextlib.suppress(queue.Empty):
+                    self._queue.get_nowait()
+                    self.dropped += 1
         self._thread.join(timeout)
-        self._rec.flush(timeout_sec=timeout)  # a viewer that never connected must not hang us
+        if self._thread.is_alive():
+            self.delivered = False
+            log.warning("Rerun: the telemetry thread did not finish in %.1f s", timeout)
+            return
+        try:
+            self._rec.flush(timeout_sec=timeout)
+        except Exception as exc:  # the SDK raises when the timeout passes
+            self.delivered = False
+            log.warning(
+                "Rerun: the recording could not be handed over in %.1f s (%s)", timeout, exc
+            )
+            return
         if self.settings.mode == "save":
-            self._rec.disconnect()
+            self._rec.disconnect()  # a file: closes at once
 
     # ------------------------------------------------------------ telemetry thread
 
@@ -199,7 +437,7 @@ class Telemetry:
             rrb.Horizontal(
                 rrb.Vertical(
                     rrb.Spatial2DView(name="static camera", origin="world/static_camera/image"),
-                    rrb.Spatial2DView(name="hand camera", origin="cameras/ego"),
+                    rrb.Spatial2DView(name="hand camera", origin="world/hand_camera/image"),
                 ),
                 rrb.Vertical(
                     rrb.Spatial3DView(name="robot", origin="world"),
@@ -223,6 +461,10 @@ class Telemetry:
         rr = self._rr
         rec = self._rec
         self._joints: dict[str, Any] = {}
+        self._scene_paths: list[str] = []  # entities the last EpisodeReset logged
+        self._scene_episode = -1  # the last EpisodeReset's episode
+        self._scene_frames: dict[str, tuple[str, str]] = {}  # object -> (entity, frame)
+        self._scene_logged: dict[str, np.ndarray] = {}  # object -> last logged xyz + xyzw
         # One transform tree for the 3D view: its origin ("world") is the robot's base
         # frame, and the camera and the markers hang from it by named frames.
         rec.log("world", rr.CoordinateFrame(BASE_FRAME), static=True)
@@ -277,6 +519,32 @@ class Telemetry:
                 static=True,
             )
 
+    def _log_hand_camera(self, K: np.ndarray) -> None:
+        rr, rec = self._rr, self._rec
+        rec.log(
+            "world/hand_camera",
+            rr.Transform3D(
+                translation=self._ego_mount[:3, 3],
+                mat3x3=self._ego_mount[:3, :3],
+                parent_frame=HAND_FRAME,
+                child_frame=HAND_CAMERA_FRAME,
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/hand_camera/image",
+            rr.Pinhole(
+                image_from_camera=K,
+                width=round(K[0, 2] * 2),
+                height=round(K[1, 2] * 2),
+                camera_xyz=rr.ViewCoordinates.RDF,
+                parent_frame=HAND_CAMERA_FRAME,
+                child_frame=HAND_IMAGE_FRAME,
+            ),
+            rr.CoordinateFrame(HAND_IMAGE_FRAME),
+            static=True,
+        )
+
     def _run(self) -> None:
         while True:
             item = self._queue.get()
@@ -284,25 +552,51 @@ class Telemetry:
                 return
             try:
                 if isinstance(item, Tick):
+                    cpu = time.thread_time()
                     self._log_tick(item)
+                    self.tick_cpu_s += time.thread_time() - cpu
+                    self.ticks_logged += 1
+                elif isinstance(item, ScenePoses):
+                    self._log_scene_poses(item)
+                elif isinstance(item, EpisodeReset):
+                    self._log_reset(item)
                 else:
                     self._log_event(item)
                 self.sent += 1
             except Exception as exc:
                 log.warning("Rerun logging failed: %s", exc)
 
+    def _image(self, pixels: np.ndarray) -> Any:
+        """A camera image as logged: JPEG unless raw images were asked for (JPEG takes
+        8-bit RGB or grey only)."""
+        image = self._rr.Image(pixels)
+        if (
+            self.settings.raw_images
+            or pixels.dtype != np.uint8
+            or (pixels.ndim == 3 and pixels.shape[2] != 3)
+        ):
+            return image
+        return image.compress(jpeg_quality=self.settings.jpeg_quality)
+
     def _log_tick(self, t: Tick) -> None:
         rr, rec = self._rr, self._rec
         rec.set_time(TIMELINE, duration=t.time)
         rec.set_time(TICK, sequence=t.tick)
+        if t.episode_tick >= 0:
+            rec.set_time(EPISODE_TICK, sequence=t.episode_tick)
         if t.static_image is not None:
-            rec.log("world/static_camera/image", rr.Image(t.static_image))
+            rec.log("world/static_camera/image", self._image(t.static_image))
         if t.ego_image is not None:
-            rec.log("cameras/ego", rr.Image(t.ego_image))
+            rec.log("world/hand_camera/image", self._image(t.ego_image))
         if len(t.markers_cam):
             rec.log(
                 "world/static_camera/markers",
-                rr.Points3D(t.markers_cam, radii=0.012, colors=[255, 0, 255]),
+                rr.Points3D(
+                    t.markers_cam,
+                    radii=0.012,
+                    colors=[255, 0, 255],
+                    labels=["predicted"] * len(t.markers_cam),
+                ),
             )
         for i in range(7):
             rec.log(f"robot/q/j{i + 1}", rr.Scalars(float(t.q[i])))
@@ -320,7 +614,84 @@ class Telemetry:
         for name in FINGER_JOINTS:
             joint = self._joints.get(name)
             if joint is not None:
-                rec.log("world/robot/transforms", joint.compute_transform(t.gripper_width / 2))
+                rec.log(
+                    "world/robot/transforms",
+                    joint.compute_transform(finger_position(t.gripper_width)),
+                )
+
+    def _log_reset(self, r: EpisodeReset) -> None:
+        """The scene's objects at their initial poses, replacing the last episode's, and
+        the marked objects' true markers.
+
+        Each object has a frame of its own (``scene_<name>``), placed in the base frame by
+        a transform on its entity; its shape and its true marker sit at that frame's
+        origin. :class:`ScenePoses` then move the object by that transform alone."""
+        rr, rec = self._rr, self._rec
+        rec.set_time(TIMELINE, duration=r.time)
+        rec.set_time(EPISODE, sequence=r.episode)
+        rec.set_time(EPISODE_TICK, sequence=0)
+        for path in self._scene_paths:  # the last episode's objects go, markers and all
+            rec.log(path, rr.Clear(recursive=False))
+        self._scene_paths = []
+        self._scene_frames = {}
+        self._scene_logged = {}
+        self._scene_episode = r.episode
+        marked = set(r.marked)
+        for o in r.objects:
+            entity = _entity_name(o.name)
+            path, frame = f"world/scene/{entity}", f"scene_{entity}"
+            self._scene_paths.append(path)
+            self._scene_frames[o.name] = (path, frame)
+            yaw_quaternion = [0.0, 0.0, float(np.sin(o.yaw / 2)), float(np.cos(o.yaw / 2))]
+            self._scene_logged[o.name] = np.array([*o.position, *yaw_quaternion])
+            rec.log(
+                path,
+                self._object_transform(frame, o.position, yaw_quaternion),
+                _shape(rr, o),
+                rr.CoordinateFrame(frame),
+            )
+            if o.name in marked:
+                self._scene_paths.append(f"{path}/true_marker")
+                rec.log(
+                    f"{path}/true_marker",
+                    rr.Points3D(
+                        [[0.0, 0.0, 0.0]],
+                        radii=0.012,
+                        colors=[0, 255, 0],
+                        labels=[f"{o.name} (true)"],
+                    ),
+                    rr.CoordinateFrame(frame),
+                )
+
+    def _object_transform(self, frame: str, position: Any, quaternion_xyzw: Any) -> Any:
+        return self._rr.Transform3D(
+            translation=position,
+            quaternion=self._rr.Quaternion(xyzw=quaternion_xyzw),
+            parent_frame=BASE_FRAME,
+            child_frame=frame,
+        )
+
+    def _log_scene_poses(self, p: ScenePoses) -> None:
+        """Move the last reset's objects (and their true markers) to where the simulator
+        says they are, those that moved since they were last logged; poses of another
+        episode or of objects the reset did not name are ignored."""
+        if p.state.episode != self._scene_episode:
+            self.scene_poses_ignored += len(p.state.objects)
+            return
+        rec = self._rec
+        rec.set_time(TIMELINE, duration=p.time)
+        rec.set_time(EPISODE, sequence=p.state.episode)
+        for o in p.state.objects:
+            where = self._scene_frames.get(o.name)
+            if where is None:
+                self.scene_poses_ignored += 1
+                continue
+            pose = np.array([*o.position, *o.orientation])
+            change = np.abs(pose - self._scene_logged[o.name])
+            if change[:3].max() <= SCENE_MOVE_M and change[3:].max() <= SCENE_TURN:
+                continue
+            self._scene_logged[o.name] = pose
+            rec.log(where[0], self._object_transform(where[1], o.position, o.orientation))
 
     def _log_event(self, e: Event) -> None:
         rr, rec = self._rr, self._rec
@@ -330,3 +701,32 @@ class Telemetry:
         rec.log("events", rr.TextLog(e.text, level=e.level))
         if e.success is not None:
             rec.log("episode/success", rr.Scalars(1.0 if e.success else 0.0))
+
+
+def _shape(rr: Any, o: SceneObject) -> Any:
+    """An object's shape, centred at the origin of its own frame (its pose is the frame's)."""
+    color = [round(c * 255) for c in o.rgba]
+    if o.shape == "box":
+        return rr.Boxes3D(
+            half_sizes=[np.asarray(o.size) / 2],
+            centers=[[0.0, 0.0, 0.0]],
+            colors=[color],
+            fill_mode="solid",
+            labels=[o.name],
+        )
+    if o.shape == "sphere":
+        return rr.Ellipsoids3D(
+            half_sizes=[[o.size[0] / 2] * 3],
+            centers=[[0.0, 0.0, 0.0]],
+            colors=[color],
+            fill_mode="solid",
+            labels=[o.name],
+        )
+    return rr.Cylinders3D(  # along the frame's z, as PyBullet's
+        lengths=[o.size[2]],
+        radii=[o.size[0] / 2],
+        centers=[[0.0, 0.0, 0.0]],
+        colors=[color],
+        fill_mode="solid",
+        labels=[o.name],
+    )
