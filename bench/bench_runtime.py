@@ -90,6 +90,8 @@ def run_model(model: Path, seconds: float) -> dict[str, float]:
     s = json.loads(lines[-1])
     s["wall_s"] = wall
     s["ended_by"] = ended_by
+    for k, v in (s.get("driver") or {}).items():  # what the driver counted of the commands
+        s[f"driver_{k}"] = v
     return s
 
 
@@ -197,6 +199,10 @@ def main() -> None:
         "commands_sent",
         "command_gaps",
         "command_gap_ms_max",
+        "command_put_errors",
+        "driver_commands_received",
+        "driver_commands_missed",
+        "driver_commands_superseded",
         "telemetry_dropped",
         "runtime_rss_mib",
         "onnxruntime_tick_ms_p50",

@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ import zenoh
 
 from civil.runtime.cameras import Camera, OpenCVCamera, ZenohCamera
 from civil.runtime.controller import ArmController, ControllerConfig
+from civil.runtime.limits import LimitsError, limits_for_robot, query_robot_info
 from civil.runtime.loop import LoopConfig, PolicyLoop, SafetyStop
 from civil.runtime.model_dir import ModelDirError
 from civil.runtime.policy import PolicyRunner
@@ -33,7 +34,12 @@ from civil.runtime.protocol import (
     ResetRequest,
     parse_document,
 )
-from civil.runtime.telemetry import Event, Telemetry, TelemetrySettings
+from civil.runtime.telemetry import (
+    EpisodeReset,
+    Event,
+    Telemetry,
+    TelemetrySettings,
+)
 from civil.runtime.transport import (
     DEFAULT_ENDPOINT,
     Latest,
@@ -46,6 +52,10 @@ from civil.runtime.transport import (
 log = logging.getLogger(__name__)
 
 SHIPPED_MODEL = Path(__file__).parent / "models" / "pick"
+# How long a reset query waits for its reply. Drivers bound their resets themselves
+# (civil-franka from the distance to travel, franka/driver.py reset_time_bound_s); this
+# only catches a driver that never answers.
+RESET_REPLY_S = 60.0
 
 
 class RunError(RuntimeError):
@@ -53,10 +63,26 @@ class RunError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class FrankaSettings:
+    """``--robot NAME --fci-ip HOST``: the civil-franka driver civil-run starts."""
+
+    fci_ip: str
+    max_speed: float = 0.25  # of the robot's velocity limits, for first runs on hardware
+    realtime: str = "enforce"  # "ignore" on a kernel without real-time scheduling
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.max_speed <= 1.0:
+            raise ValueError(f"--max-speed must be in (0, 1], got {self.max_speed}")
+        if self.realtime not in ("enforce", "ignore"):
+            raise ValueError(f"--realtime must be enforce or ignore, got {self.realtime!r}")
+
+
+@dataclass(frozen=True)
 class RunSettings:
     model: Path = SHIPPED_MODEL
     robot: str = "sim"  # "sim": start a civil-sim driver; anything else: attach to that robot name
     attach: bool = False
+    franka: FrankaSettings | None = None  # start civil-franka for ``robot`` (not with attach)
     task: str | None = None  # default: the model's task
     episodes: int = 1
     seed: int = 0
@@ -83,6 +109,11 @@ class RunSettings:
             raise ValueError(f"--seed must be from 0 to 2^32 - 1 - episodes, got {self.seed}")
         if self.threads < 1:
             raise ValueError(f"--threads must be at least 1, got {self.threads}")
+        if self.franka is not None and (self.robot == "sim" or self.attach):
+            raise ValueError(
+                "--fci-ip starts civil-franka for a real robot: name it with --robot (not "
+                "sim), without --attach"
+            )
 
 
 # Safety stops that say the machine fell behind (a stale camera or joint state, missed
@@ -125,10 +156,20 @@ class Summary:
     commands_sent: int = 0
     command_gaps: int = 0  # gaps between commands longer than their ttl (see docs/protocol.md)
     command_gap_ms_max: float | None = None
+    command_put_errors: int = 0  # commands Zenoh refused to send
+    controller_realtime: bool | None = None  # the controller thread ran under SCHED_FIFO
+    # What the driver counted, where the runtime started it (--robot sim): commands it
+    # received, missed (seq jumps on arrival) and superseded before acting on them.
+    driver: dict[str, Any] | None = None
     telemetry_dropped: int = 0
+    scene_poses_dropped: int = 0  # malformed SCENE_STATE messages (telemetry only)
+    telemetry_delivered: bool = True  # False: the viewer never took the end of the recording
     stopped_by: str | None = None
     stop_detail: str = ""
     task: str = ""  # the task the scenarios were drawn from (--task, else the model's)
+    # The encoders' precision as the export recorded it, and for int8 the calibration data.
+    model_precision: str = ""
+    model_calibration: dict[str, Any] | None = None
     retried: list[dict[str, Any]] = field(default_factory=list)  # episodes run again, and why
     per_episode: list[dict[str, Any]] = field(default_factory=list)
     tick_ms: list[float] = field(default_factory=list)
@@ -158,11 +199,17 @@ class Summary:
             "deadline_misses": self.deadline_misses,
             "commands_sent": self.commands_sent,
             "command_gaps": self.command_gaps,
+            "command_put_errors": self.command_put_errors,
+            "controller_realtime": self.controller_realtime,
+            "driver": self.driver,
             "command_gap_ms_max": self.command_gap_ms_max,
             "telemetry_dropped": self.telemetry_dropped,
+            "scene_poses_dropped": self.scene_poses_dropped,
             "stopped_by": self.stopped_by,
             "retried": len(self.retried),
             "retried_by": sorted({r["reason"] for r in self.retried}),
+            "model_precision": self.model_precision,
+            "model_calibration": self.model_calibration,
         }
         for stage, values in self.stage_ms.items():
             out[f"{stage}_ms_p50"] = pct(values, 50)
@@ -170,30 +217,55 @@ class Summary:
         return out
 
 
-class SimDriverProcess:
-    """A civil-sim driver we start and stop."""
+# What the summary keeps of a civil-sim driver's statistics.
+_DRIVER_COUNTS = (
+    "commands_received",
+    "commands_missed",
+    "commands_superseded",
+    "commands_malformed",
+    "overruns",
+    "real_time_factor",
+)
 
-    def __init__(self, robot: str, endpoint: str, zenoh_config: Path | None) -> None:
+
+class DriverProcess:
+    """A driver we start and stop: civil-sim (``--robot sim``), or civil-franka for a
+    Franka at ``fci_ip`` (``--robot NAME --fci-ip HOST``)."""
+
+    def __init__(
+        self,
+        robot: str,
+        endpoint: str,
+        zenoh_config: Path | None,
+        franka: FrankaSettings | None = None,
+    ) -> None:
+        module = "civil.sim_robot.cli" if franka is None else "civil.franka.cli"
         cmd = [
             sys.executable,
             "-m",
-            "civil.sim_robot.cli",
+            module,
             "--robot",
             robot,
             "--zenoh-endpoint",
             endpoint,
+            "--json",  # its statistics, one line on stdout when it stops
         ]
+        if franka is not None:
+            cmd += ["--fci-ip", franka.fci_ip, "--max-speed", str(franka.max_speed)]
+            cmd += ["--realtime", franka.realtime]
         if zenoh_config is not None:
             cmd += ["--zenoh-config", str(zenoh_config)]
         self.proc = subprocess.Popen(
             cmd,
             stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             env={**os.environ},
         )
 
-    def stop(self) -> None:
+    def stop(self) -> dict[str, Any] | None:
+        """Stop the driver; its statistics (``DriverStats.summary``), None if it printed
+        none (killed, or it had died)."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
@@ -201,6 +273,14 @@ class SimDriverProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        if self.proc.stdout is None:
+            return None
+        lines = self.proc.stdout.read().decode(errors="replace").strip().splitlines()
+        try:
+            stats = json.loads(lines[-1]) if lines else None
+        except json.JSONDecodeError:
+            return None
+        return stats if isinstance(stats, dict) else None
 
     def error_tail(self) -> str:
         if self.proc.poll() is None or self.proc.stderr is None:
@@ -238,7 +318,9 @@ def scenario_requests(settings: RunSettings, task: str) -> Iterator[str]:
 
 def _reset(session: zenoh.Session, keys: Keys, doc: str, seq: int) -> ResetReply:
     replies = list(
-        session.get(keys.reset, payload=ResetRequest(seq=seq, scene=doc).encode(), timeout=15.0)
+        session.get(
+            keys.reset, payload=ResetRequest(seq=seq, scene=doc).encode(), timeout=RESET_REPLY_S
+        )
     )
     if not replies or replies[0].ok is None:
         raise SafetyStop("driver_lost", "the driver did not answer the reset request")
@@ -320,17 +402,18 @@ def run(
         raise RunError(f"model refused: {exc}") from None
     task = settings.task or policy.meta.task
     summary.task = task
+    summary.model_precision = policy.precision
+    summary.model_calibration = policy.meta.calibration
     if task != policy.meta.task:
         log.warning("the model was trained on %r, running it on %r", policy.meta.task, task)
     requests = list(scenario_requests(settings, task))
-    driver: SimDriverProcess | None = None
+    driver: DriverProcess | None = None
     robot = "franka" if settings.robot == "sim" else settings.robot
     keys = Keys(robot)
-    endpoint = settings.zenoh_endpoint or (
-        DEFAULT_ENDPOINT if settings.attach or settings.robot != "sim" else free_endpoint()
-    )
-    if settings.robot == "sim" and not settings.attach:
-        driver = SimDriverProcess(robot, endpoint, settings.zenoh_config)
+    starts = not settings.attach and (settings.robot == "sim" or settings.franka is not None)
+    endpoint = settings.zenoh_endpoint or (free_endpoint() if starts else DEFAULT_ENDPOINT)
+    if starts:
+        driver = DriverProcess(robot, endpoint, settings.zenoh_config, settings.franka)
     telemetry: Telemetry | None = None
     cameras: dict[str, Camera] = {}
     controller: ArmController | None = None
@@ -361,17 +444,27 @@ def run(
                 f"no joint states from robot {robot!r} at {endpoint}"
                 + (f": {tail}" if tail else "")
             )
+        try:  # the driver's own limits, where it says them: the stricter of both
+            info = query_robot_info(session, keys)
+            limits = limits_for_robot(settings.controller.limits, info)
+        except LimitsError as exc:
+            raise RunError(f"robot {robot!r}: {exc}") from None
+        if info is not None:
+            log.info("robot %r is a %s: planning within the stricter limits", robot, info.model)
+        controller_config = replace(settings.controller, limits=limits)
         for name, source in settings.cameras:
             cameras[name] = OpenCVCamera(name, source)
         for name in policy.meta.common["cameras"]:  # the model's cameras (model_dir.CAMERAS)
             cameras.setdefault(name, ZenohCamera(session, keys, name))
-        static = policy.meta.camera("static")
+        static, ego = policy.meta.camera("static"), policy.meta.camera("ego")
         telemetry = Telemetry(
             settings.rerun,
             np.asarray(static.K),
             np.asarray(static.world_from_camera) if static.world_from_camera else None,
+            ego_K=np.asarray(ego.K),
+            ego_mount=None if ego.hand_from_camera is None else np.asarray(ego.hand_from_camera),
         )
-        controller = ArmController(session, keys, states, settings.controller)
+        controller = ArmController(session, keys, states, controller_config)
         controller.start()
         loop = PolicyLoop(
             policy,
@@ -384,12 +477,14 @@ def run(
             stop,
             alive.is_set,
         )
+        scene_poses = telemetry.follow_scene(session, keys, loop.t0)
         try:
             i, resets = 0, 0
             while i < len(requests):
                 controller.stop_motion()
                 resets += 1
                 reply, meta = reset_robot(session, keys, controller, requests[i], seq=resets)
+                telemetry.put(EpisodeReset.of(time.monotonic() - loop.t0, reply.episode, meta))
                 try:
                     time.sleep(0.05)
                     st, _ = status.get()
@@ -470,6 +565,9 @@ def run(
         summary.tick_ms = loop.stats.tick_ms
         summary.jitter_ms = loop.stats.jitter_ms
         summary.stage_ms = loop.stats.stage_ms
+        if scene_poses is not None:
+            scene_poses.close()
+            summary.scene_poses_dropped = scene_poses.counter.dropped
         token_sub.undeclare()
     finally:
         if controller is not None:
@@ -477,13 +575,17 @@ def run(
             summary.commands_sent = controller.stats.commands
             summary.command_gaps = controller.stats.command_gaps
             summary.command_gap_ms_max = controller.stats.max_command_gap_s * 1e3
+            summary.command_put_errors = controller.stats.put_errors
+            summary.controller_realtime = controller.stats.realtime
         for cam in cameras.values():
             cam.close()
         if telemetry is not None:
             telemetry.close()
             summary.telemetry_dropped = telemetry.dropped
+            summary.telemetry_delivered = telemetry.delivered
         if session is not None:
             session.close()
         if driver is not None:
-            driver.stop()
+            stats = driver.stop()
+            summary.driver = None if stats is None else {k: stats.get(k) for k in _DRIVER_COUNTS}
     return summary

@@ -2,11 +2,14 @@
 
     civil-run --robot sim [--model DIR] [--task pick] [--episodes N] [--seed S]
               [--split train|test] [--scenarios FILE] [--rerun spawn|serve|save:PATH|off]
-              [--rerun-bind ADDR]
+              [--rerun-bind ADDR] [--rerun-raw-images]
               [--zenoh-config FILE] [--json] [--attach] [--camera static=0 --camera ego=2]
+    civil-run --robot franka --fci-ip HOST [--max-speed 0.25] [--realtime ignore]
+              --camera static=0 --camera ego=2 ...
 
-``--robot sim`` starts a civil-sim driver and stops it at the end; ``--attach`` (or any
-other robot name) uses a driver that is already running. Exit status: 0 when the run
+``--robot sim`` starts a civil-sim driver and stops it at the end; ``--fci-ip HOST``
+starts civil-franka for the Franka at HOST the same way; ``--attach`` (or any other robot
+name without ``--fci-ip``) uses a driver that is already running. Exit status: 0 when the run
 finished, 1 after a safety stop (the arm was stopped first), 2 when it could not start.
 """
 
@@ -16,15 +19,60 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from civil.runtime.app import SHIPPED_MODEL, RunError, RunSettings, Summary, run
+from civil.runtime.app import SHIPPED_MODEL, FrankaSettings, RunError, RunSettings, Summary, run
 from civil.runtime.cameras import CameraError, parse_camera
 from civil.runtime.telemetry import TelemetryError, TelemetrySettings
+
+
+def add_franka_arguments(p: argparse.ArgumentParser, fci_help: str) -> None:
+    """--fci-ip, --max-speed and --realtime: civil-franka's, as civil-run and civil-record
+    start it (runtime.app.FrankaSettings)."""
+    p.add_argument("--fci-ip", metavar="HOST", help=fci_help)
+    p.add_argument(
+        "--max-speed",
+        type=float,
+        default=0.25,
+        metavar="FRACTION",
+        help="with --fci-ip: the robot's velocity limits scaled by this (default %(default)s)",
+    )
+    p.add_argument(
+        "--realtime",
+        choices=("enforce", "ignore"),
+        default="enforce",
+        help="with --fci-ip: 'ignore' on a kernel without real-time scheduling",
+    )
+
+
+def add_rerun_arguments(p: argparse.ArgumentParser) -> None:
+    """--rerun, --rerun-bind, --rerun-raw-images (:func:`rerun_settings` reads them)."""
+    p.add_argument("--rerun", default="off", help="spawn | serve | save:PATH | off")
+    p.add_argument(
+        "--rerun-bind",
+        default="127.0.0.1",
+        metavar="ADDR",
+        help="address --rerun serve listens on (default: this computer only; 0.0.0.0 "
+        "exposes the robot's state and images, unauthenticated, to the network)",
+    )
+    p.add_argument(
+        "--rerun-raw-images",
+        action="store_true",
+        help="log camera images raw (default: JPEG, some 15 times fewer bytes)",
+    )
+
+
+def rerun_settings(args: argparse.Namespace) -> TelemetrySettings:
+    """The telemetry settings of :func:`add_rerun_arguments`' options; TelemetryError for a
+    malformed --rerun."""
+    return dataclasses.replace(
+        TelemetrySettings.parse(args.rerun), bind=args.rerun_bind, raw_images=args.rerun_raw_images
+    )
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,18 +88,14 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="'sim' starts a simulated Franka; another name attaches to that robot",
     )
     p.add_argument("--attach", action="store_true", help="use a driver that is already running")
+    add_franka_arguments(
+        p, "start civil-franka for the Franka at HOST (its FCI address), named by --robot"
+    )
     p.add_argument("--task", help="task of the scenarios (default: the model's)")
     p.add_argument("--seed", type=int, default=0, help="first scenario seed")
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--scenarios", type=Path, help="a scenario file instead of --split/--seed")
-    p.add_argument("--rerun", default="off", help="spawn | serve | save:PATH | off")
-    p.add_argument(
-        "--rerun-bind",
-        default="127.0.0.1",
-        metavar="ADDR",
-        help="address --rerun serve listens on (default: this computer only; 0.0.0.0 "
-        "exposes the robot's state and images, unauthenticated, to the network)",
-    )
+    add_rerun_arguments(p)
     p.add_argument(
         "--zenoh-endpoint",
         help="where the driver listens (default: tcp/127.0.0.1:7447, or a free port for --robot sim)",
@@ -74,12 +118,15 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
         model=args.model,
         robot=args.robot,
         attach=args.attach,
+        franka=None
+        if args.fci_ip is None
+        else FrankaSettings(args.fci_ip, args.max_speed, args.realtime),
         task=args.task,
         episodes=args.episodes,
         seed=args.seed,
         split=args.split,
         scenarios=args.scenarios,
-        rerun=dataclasses.replace(TelemetrySettings.parse(args.rerun), bind=args.rerun_bind),
+        rerun=rerun_settings(args),
         zenoh_endpoint=args.zenoh_endpoint,
         zenoh_config=args.zenoh_config,
         cameras=tuple(parse_camera(c) for c in args.camera),
@@ -109,10 +156,26 @@ def run_command(
     except (RunError, CameraError, TelemetryError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2, None
+    finally:
+        # The arm is at rest and the driver stopped: from here a signal ends the process at
+        # once, whatever the Rerun SDK still waits on at exit.
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if summary.stopped_by is not None:
         print(f"{prog}: arm stopped ({summary.stopped_by}): {summary.stop_detail}", file=sys.stderr)
         return 1, summary
     return 0, summary
+
+
+def exit_status(code: int, summary: Summary | None) -> int:
+    """``code``, or the process ends here with it when the Rerun viewer never took the end
+    of the recording: the SDK would wait on it for some ten seconds at exit, for data
+    nobody will see."""
+    if summary is not None and not summary.telemetry_delivered:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def print_summary(summary: Summary, as_json: bool) -> None:
@@ -141,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     code, summary = run_command("civil-run", args)
     if summary is not None:
         print_summary(summary, args.json)
-    return code
+    return exit_status(code, summary)
 
 
 if __name__ == "__main__":

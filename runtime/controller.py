@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from civil.common.realtime import request_realtime
 from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits
 from civil.runtime.protocol import MAX_TTL_S, JointState, JointVelocityCommand, Keys
 from civil.runtime.smoothing import VelocityTracker
@@ -36,7 +37,7 @@ GRIPPER_OPEN_BELOW = 0.4
 @dataclass(frozen=True)
 class ControllerConfig:
     rate_hz: float = 250.0
-    ttl_s: float = 0.05  # a command is valid this long: about 12 command periods
+    ttl_s: float = 0.1  # a command is valid this long: 25 command periods (docs/protocol.md)
     limits: JointLimits = field(default_factory=lambda: FRANKA)
     rest_velocity: float = 1e-4  # rad/s: at rest below this on every joint
 
@@ -74,6 +75,9 @@ class ControllerStats:
     command_gaps: int = 0
     max_command_gap_s: float = 0.0
     put_errors: int = 0  # commands Zenoh refused to send
+    # Whether the controller thread runs under SCHED_FIFO (civil.common.realtime); None
+    # before it started.
+    realtime: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -95,10 +99,19 @@ class ArmController:
         record: bool = False,
     ) -> None:
         self.config = config or ControllerConfig()
-        self._pub = session.declare_publisher(keys.command, express=True)
+        # Commands go out at once (express), ahead of anything else on the link, and are
+        # never dropped by congestion control: a full queue waits (docs/protocol.md).
+        self._pub = session.declare_publisher(
+            keys.command,
+            express=True,
+            priority=zenoh.Priority.REAL_TIME,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         self._states = states
         self._tracker = VelocityTracker(1.0 / self.config.rate_hz, self.config.limits)
         self._lock = threading.Lock()
+        self._put_lock = threading.Lock()  # held while a command is sent
         self._target = np.zeros(N_JOINTS)
         self._gripper = Gripper()
         self._seq = 0
@@ -177,6 +190,8 @@ class ArmController:
         gripper state the reset left, so that the first command after it agrees."""
         with self._lock:
             self._silent = True
+        with self._put_lock:  # a command being sent is out before the block begins
+            pass
         try:
             yield
         finally:
@@ -210,6 +225,12 @@ class ArmController:
     # ------------------------------------------------------------ controller thread
 
     def _run(self) -> None:
+        self.stats.realtime = request_realtime()
+        if not self.stats.realtime:
+            log.warning(
+                "the controller thread runs at normal priority (SCHED_FIFO refused): on a "
+                "loaded machine a command gap can stop the arm (docs/real-robot.md)"
+            )
         period = 1.0 / self.config.rate_hz
         nxt = time.perf_counter()
         while self._running.is_set():
@@ -227,24 +248,13 @@ class ArmController:
                     self._past_limit(state.q)
                 if not np.any(target) and np.all(np.abs(v) < self.config.rest_velocity):
                     self._at_rest.set()
-                # Published under the lock, so that none goes out once silent() is entered.
+            # Sent outside the policy's lock: a send that waits (congestion control
+            # "block", docs/protocol.md) must not hold up set_target. silent() waits for a
+            # send in flight, and none starts once it has begun.
+            with self._put_lock:
                 if not self._silent:
-                    self._seq += 1
-                    cmd = JointVelocityCommand(
-                        seq=self._seq,
-                        time=time.time(),
-                        ttl=self.config.ttl_s,
-                        dq=v,
-                        gripper=1.0 if closed else 0.0,
-                    )
-                    try:
-                        self._pub.put(cmd.encode())
-                    except zenoh.ZError:
-                        self.stats.put_errors += 1
-                    self.stats.commands += 1
-                    self._note_gap(time.monotonic())
-                    if self.record:
-                        self.log.append((time.perf_counter(), v.copy()))
+                    self._publish(v, closed)
+            with self._lock:
                 # After the gap check: a stall shows as the gap it made, not as an old action.
                 self._guard(time.monotonic())
             nxt += period
@@ -256,6 +266,25 @@ class ArmController:
                 self.stats.max_cycle_late_s = max(self.stats.max_cycle_late_s, -delay)
                 if delay < -0.1:
                     nxt = time.perf_counter()
+
+    def _publish(self, v: np.ndarray, closed: bool) -> None:
+        self._seq += 1
+        cmd = JointVelocityCommand(
+            seq=self._seq,
+            time=time.time(),
+            ttl=self.config.ttl_s,
+            dq=v,
+            gripper=1.0 if closed else 0.0,
+        )
+        try:
+            self._pub.put(cmd.encode())
+        except zenoh.ZError:
+            self.stats.put_errors += 1
+        self.stats.commands += 1
+        with self._lock:
+            self._note_gap(time.monotonic())
+        if self.record:
+            self.log.append((time.perf_counter(), v.copy()))
 
     def _guard(self, now: float) -> None:
         """Under the lock, each cycle: zero the target when the episode's time is up or

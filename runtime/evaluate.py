@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from civil.runtime.app import Summary
-from civil.runtime.cli import add_run_arguments, run_command
+from civil.runtime.cli import add_run_arguments, exit_status, run_command
 
 
 def plot(summary: Summary, path: Path, title: str) -> None:
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         if s["retried"]:
             print(f"episodes run again: {s['retried']} ({', '.join(s['retried_by'])})")
         print(f"plot: {out}")
-    return code
+    return exit_status(code, summary)
 
 
 if __name__ == "__main__":

@@ -270,6 +270,7 @@ class PolicyLoop:
                     deadline_missed=missed,
                     static_image=frames["static"].pixels if new_static else None,
                     ego_image=frames["ego"].pixels if new_ego else None,
+                    episode_tick=steps,
                 )
             )
             if streak >= self.config.miss_streak:

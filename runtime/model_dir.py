@@ -34,6 +34,7 @@ MAX_POLICY_RATE_HZ = 50.0
 META_FILE = "civil_model.json"
 ROLES = ("static_encoder", "ego_encoder", "policy")
 CAMERAS = ("static", "ego")  # the cameras the model sees; their streams are named so
+PRECISIONS = ("float32", "int8-static")  # of the encoders (the policy graph is float32)
 _DTYPES = {"uint8": np.uint8, "float32": np.float32}
 _ORT_TYPES = {"tensor(uint8)": "uint8", "tensor(float)": "float32"}
 
@@ -98,6 +99,9 @@ class CameraMeta:
     height: int
     K: tuple[tuple[float, ...], ...]  # 3x3 intrinsics (px) of the camera the model was trained on
     world_from_camera: tuple[tuple[float, ...], ...] | None  # 4x4, None for a moving camera
+    # 4x4 pose in the hand's frame of a camera fixed to the hand; None where the model's
+    # metadata does not say (a fixed camera, or a model exported before the field).
+    hand_from_camera: tuple[tuple[float, ...], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -136,20 +140,101 @@ class ModelMeta:
     def task(self) -> str:
         return str(self.common["task"])
 
+    @property
+    def precision(self) -> str:
+        """The encoders' precision: "float32" or "int8-static" (calibrated on data, see
+        ``calibration``); exports before the field have ``int8_encoders``."""
+        if "precision" in self.common:
+            return str(self.common["precision"])
+        return "int8-uncalibrated" if self.common.get("int8_encoders") else "float32"
+
+    @property
+    def calibration(self) -> dict[str, Any] | None:
+        """For int8: the calibration data's file name, SHA-256 and frame counts."""
+        return self.common.get("calibration")
+
+    def describe(self) -> str:
+        """One line naming the model and its variant, for logs and summaries."""
+        c = self.calibration
+        where = (
+            f" calibrated on {c.get('frames')} frames of {c.get('dataset')} "
+            f"(sha256 {str(c.get('dataset_sha256'))[:12]})"
+            if isinstance(c, dict)
+            else ""
+        )
+        return (
+            f"{self.method} {self.common.get('encoder', '?')} ({self.task}, "
+            f"{self.policy_rate_hz:g} Hz): {self.precision} encoders{where}"
+        )
+
     def camera(self, name: str) -> CameraMeta:
         c = self.common["cameras"][name]
-        pose = c.get("world_from_camera")
+
+        def matrix(key: str) -> tuple[tuple[float, ...], ...] | None:
+            m = c.get(key)
+            return None if m is None else tuple(tuple(float(v) for v in row) for row in m)
+
         return CameraMeta(
             width=int(c["width"]),
             height=int(c["height"]),
-            K=tuple(tuple(float(v) for v in row) for row in c["K"]),
-            world_from_camera=None
-            if pose is None
-            else tuple(tuple(float(v) for v in row) for row in pose),
+            K=matrix("K"),
+            world_from_camera=matrix("world_from_camera"),
+            hand_from_camera=matrix("hand_from_camera"),
         )
 
     def to_json(self) -> dict[str, Any]:
         return {"common": self.common, "graphs": {k: g.to_json() for k, g in self.graphs.items()}}
+
+
+_OPT_LEVELS = ("disabled", "basic", "extended", "all")
+_EXECUTION_MODES = ("sequential", "parallel")
+
+
+@dataclass(frozen=True)
+class SessionSettings:
+    """onnxruntime's settings for every session of a model (bench/bench_export.py measures
+    them). ``intra_op_threads`` 1 leaves the other core of a 2-core computer to the
+    controller and cameras, and lets the two encoders run at once, one per core."""
+
+    intra_op_threads: int = 1
+    graph_optimization: str = "all"  # one of _OPT_LEVELS
+    mem_arena: bool = True  # onnxruntime's CPU memory arena
+    execution_mode: str = "sequential"  # inter-op parallelism: "parallel" for independent branches
+
+    def __post_init__(self) -> None:
+        if not _int(self.intra_op_threads, 1, 256):
+            raise ValueError(f"intra_op_threads must be 1 to 256, got {self.intra_op_threads!r}")
+        if self.graph_optimization not in _OPT_LEVELS:
+            raise ValueError(
+                f"graph_optimization must be one of {_OPT_LEVELS}, got {self.graph_optimization!r}"
+            )
+        if self.execution_mode not in _EXECUTION_MODES:
+            raise ValueError(
+                f"execution_mode must be one of {_EXECUTION_MODES}, got {self.execution_mode!r}"
+            )
+
+    def options(self) -> Any:
+        """An ``onnxruntime.SessionOptions`` with these settings."""
+        import onnxruntime as ort  # noqa: PLC0415
+
+        levels = {
+            "disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+            "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+            "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+            "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+        }
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = self.intra_op_threads
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = levels[self.graph_optimization]
+        opts.enable_cpu_mem_arena = self.mem_arena
+        opts.execution_mode = (
+            ort.ExecutionMode.ORT_PARALLEL
+            if self.execution_mode == "parallel"
+            else ort.ExecutionMode.ORT_SEQUENTIAL
+        )
+        opts.log_severity_level = 3
+        return opts
 
 
 def canonical(common: dict[str, Any]) -> str:
@@ -232,6 +317,15 @@ def _validate(meta: ModelMeta, path: Path) -> None:
     for key in ("method", "task"):
         if not (isinstance(c[key], str) and c[key]):
             raise bad(f"{key} must be a non-empty string, got {c[key]!r}")
+    if c.get("precision", "float32") not in PRECISIONS:
+        raise bad(f"precision must be one of {list(PRECISIONS)}, got {c.get('precision')!r}")
+    cal = c.get("calibration")
+    if c.get("precision") == "int8-static" and not (
+        isinstance(cal, dict)
+        and _SHA256.match(str(cal.get("dataset_sha256", "")))
+        and _int(cal.get("frames"), 1, 10**7)
+    ):
+        raise bad("an int8-static model needs its calibration's dataset_sha256 and frames")
     marked = c.get("marked", [])
     if not (isinstance(marked, list) and all(isinstance(m, str) for m in marked)):
         raise bad(f"marked must be a list of object names, got {marked!r}")
@@ -256,9 +350,10 @@ def _validate_cameras(meta: ModelMeta, bad: Any) -> None:
                 )
         if not _matrix(cam.get("K"), 3):
             raise bad(f"camera {name!r} K must be a 3x3 matrix of finite numbers")
-        pose = cam.get("world_from_camera")
-        if pose is not None and not _matrix(pose, 4):
-            raise bad(f"camera {name!r} world_from_camera must be null or a 4x4 matrix")
+        for key in ("world_from_camera", "hand_from_camera"):
+            pose = cam.get(key)
+            if pose is not None and not _matrix(pose, 4):
+                raise bad(f"camera {name!r} {key} must be null or a 4x4 matrix")
         image = meta.graphs[f"{name}_encoder"].inputs
         want = (1, cam["height"], cam["width"], 3)
         if len(image) != 1 or image[0].shape != want or image[0].dtype != "uint8":
@@ -303,8 +398,11 @@ def _read_inside(directory: Path, name: str, role: str) -> bytes:
     return path.read_bytes()
 
 
-def verify(directory: Path, threads: int = 1) -> tuple[ModelMeta, dict[str, Any]]:
-    """Check a model directory and open an onnxruntime session per role.
+def verify(
+    directory: Path, settings: SessionSettings | int = 1
+) -> tuple[ModelMeta, dict[str, Any]]:
+    """Check a model directory and open an onnxruntime session per role (``settings``, or
+    an intra-op thread count with the other settings' defaults).
 
     Raises :class:`ModelDirError` naming the first problem: a missing or altered file,
     embedded metadata that differs from the JSON, inputs or outputs not as declared.
@@ -329,7 +427,7 @@ def verify(directory: Path, threads: int = 1) -> tuple[ModelMeta, dict[str, Any]
                 blobs[name] = blob
             for name, _ in spec.external_data:
                 (Path(private) / name).write_bytes(blobs[name])
-            sess = _session(path, blobs[spec.file], Path(private), spec, threads)
+            sess = _session(path, blobs[spec.file], Path(private), spec, settings)
         props = sess.get_modelmeta().custom_metadata_map
         if props.get("civil.role") != role:
             raise ModelDirError(
@@ -341,17 +439,17 @@ def verify(directory: Path, threads: int = 1) -> tuple[ModelMeta, dict[str, Any]
     return meta, sessions
 
 
-def _session(path: Path, model: bytes, external: Path, spec: GraphSpec, threads: int) -> Any:
+def _session(
+    path: Path, model: bytes, external: Path, spec: GraphSpec, settings: SessionSettings | int
+) -> Any:
     import onnxruntime as ort  # noqa: PLC0415
 
-    opts = ort.SessionOptions()
+    if not isinstance(settings, SessionSettings):
+        settings = SessionSettings(intra_op_threads=settings)
+    opts = settings.options()
     opts.add_session_config_entry(
         "session.model_external_initializers_file_folder_path", str(external)
     )
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.log_severity_level = 3
     try:
         sess = ort.InferenceSession(model, sess_options=opts, providers=["CPUExecutionProvider"])
     except Exception as exc:

@@ -3,14 +3,18 @@ k+1 steps of states and features, the policy once per tick."""
 
 from __future__ import annotations
 
+import logging
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from civil.runtime.cameras import fit
-from civil.runtime.model_dir import ModelMeta, verify
+from civil.runtime.model_dir import ModelMeta, SessionSettings, verify
+
+log = logging.getLogger(__name__)
 
 
 class ModelOutputError(RuntimeError):
@@ -33,14 +37,28 @@ def _finite(name: str, *arrays: np.ndarray) -> None:
 class PolicyRunner:
     """Checks a model directory, then runs it. ``threads`` is onnxruntime's intra-op
     thread count per session (1 leaves the other core to the controller and cameras on a
-    2-core computer)."""
+    2-core computer); ``settings`` gives every session setting instead.
 
-    def __init__(self, model_dir: Path, threads: int = 1) -> None:
+    :meth:`encode` runs the two encoders at once, the ego encoder on a worker thread
+    (onnxruntime releases the GIL while it computes), so that with one intra-op thread
+    each the two cameras' encoders use the two cores."""
+
+    def __init__(
+        self, model_dir: Path, threads: int = 1, settings: SessionSettings | None = None
+    ) -> None:
+        self.settings = settings or SessionSettings(intra_op_threads=threads)
         self.meta: ModelMeta
-        self.meta, self._sessions = verify(model_dir, threads)
+        self.meta, self._sessions = verify(model_dir, self.settings)
         self._static_cam = self.meta.camera("static")
         self._ego_cam = self.meta.camera("ego")
         self._window: deque[tuple[np.ndarray, ...]] = deque(maxlen=self.meta.window)
+        self._worker: ThreadPoolExecutor | None = None
+        log.info("model %s: %s", model_dir, self.meta.describe())
+
+    @property
+    def precision(self) -> str:
+        """The encoders' precision, as the export recorded it ("float32", "int8-static")."""
+        return self.meta.precision
 
     def encode_static(self, rgb: np.ndarray) -> StaticFeatures:
         img = fit(rgb, self._static_cam.width, self._static_cam.height)[None]
@@ -53,6 +71,30 @@ class PolicyRunner:
         (ego,) = self._sessions["ego_encoder"].run(None, {"image": img})
         _finite("ego encoder", ego)
         return ego[0]
+
+    def encode(
+        self, static_rgb: np.ndarray | None, ego_rgb: np.ndarray | None
+    ) -> tuple[StaticFeatures | None, np.ndarray | None]:
+        """Both cameras' features, computed concurrently when both frames are new (None:
+        that camera has no new frame, its result is None)."""
+        if static_rgb is None or ego_rgb is None:
+            return (
+                None if static_rgb is None else self.encode_static(static_rgb),
+                None if ego_rgb is None else self.encode_ego(ego_rgb),
+            )
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="civil-ego-encoder")
+        ego = self._worker.submit(self.encode_ego, ego_rgb)
+        try:
+            static = self.encode_static(static_rgb)
+        finally:
+            ego_f = ego.result()  # never leave the worker running past a failure
+        return static, ego_f
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
 
     def reset(self) -> None:
         self._window.clear()

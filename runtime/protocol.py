@@ -50,6 +50,8 @@ class MessageType(enum.IntEnum):
     DRIVER_STATUS = 4
     RESET_REQUEST = 5
     RESET_REPLY = 6
+    ROBOT_INFO = 7
+    SCENE_STATE = 8
 
 
 class Encoding(enum.IntEnum):
@@ -106,6 +108,17 @@ class Keys:
     @property
     def reset(self) -> str:
         return f"{self.prefix}/reset"
+
+    @property
+    def info(self) -> str:
+        """Queryable answering :class:`RobotInfo`: the robot's model and the limits the
+        driver enforces."""
+        return f"{self.prefix}/info"
+
+    @property
+    def scene(self) -> str:
+        """The scene's object poses (:class:`SceneState`): simulators only, for display."""
+        return f"{self.prefix}/scene"
 
     @property
     def alive(self) -> str:
@@ -487,11 +500,237 @@ class ResetReply:
         )
 
 
-Message = JointState | JointVelocityCommand | CameraFrame | DriverStatus | ResetRequest | ResetReply
+MAX_INFO_JOINTS = 64  # joints one ROBOT_INFO may describe
+
+
+def _limit_vec(values: object, what: str) -> np.ndarray:
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class RobotInfo:
+    """What a driver's robot is and the limits it enforces (the reply of the
+    ``civil/<robot>/info`` queryable).
+
+    The limits are the driver's own: its robot's published joint limits, the velocity
+    limits already scaled by any speed fraction the driver was started with. A client
+    plans within the stricter of these and its own (:func:`civil.runtime.limits.limits_for_robot`).
+    """
+
+    model: str  # e.g. "fr3", "panda"
+    q_min: np.ndarray  # (J,) rad
+    q_max: np.ndarray  # (J,) rad
+    dq_max: np.ndarray  # (J,) rad/s
+    ddq_max: np.ndarray  # (J,) rad/s^2
+    dddq_max: np.ndarray  # (J,) rad/s^3
+
+    _HEAD: ClassVar[struct.Struct] = struct.Struct("<HBx")
+    KIND: ClassVar[MessageType] = MessageType.ROBOT_INFO
+    _FIELDS: ClassVar[tuple[str, ...]] = ("q_min", "q_max", "dq_max", "ddq_max", "dddq_max")
+
+    def __post_init__(self) -> None:
+        for name in self._FIELDS:
+            object.__setattr__(self, name, _limit_vec(getattr(self, name), f"RobotInfo.{name}"))
+        problem = _info_problem(
+            self.model.encode("utf-8"), [getattr(self, f) for f in self._FIELDS]
+        )
+        if problem:
+            raise ValueError(f"RobotInfo: {problem}")
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.q_min.shape[0])
+
+    def encode(self) -> bytes:
+        name = self.model.encode("utf-8")
+        head = self._HEAD.pack(self.n_joints, len(name))
+        body = np.concatenate([getattr(self, f) for f in self._FIELDS]).astype("<f8").tobytes()
+        return _frame(self.KIND, head + name + body)
+
+    @classmethod
+    def decode(cls, data: bytes) -> RobotInfo:
+        payload = _payload(data, cls.KIND)
+        if len(payload) < cls._HEAD.size:
+            raise ProtocolError(f"ROBOT_INFO payload truncated: {len(payload)} bytes")
+        n, name_len = cls._HEAD.unpack_from(payload)
+        if not 0 < n <= MAX_INFO_JOINTS:
+            raise ProtocolError(f"ROBOT_INFO joint count must be 1..{MAX_INFO_JOINTS}, got {n}")
+        start = cls._HEAD.size + name_len
+        expected = start + 5 * 8 * n
+        if len(payload) != expected:
+            raise ProtocolError(
+                f"ROBOT_INFO of {n} joints with a {name_len}-byte model name needs "
+                f"{expected} payload bytes, got {len(payload)}"
+            )
+        name = bytes(payload[cls._HEAD.size : start])
+        values = np.frombuffer(payload[start:], dtype="<f8").astype(np.float64).reshape(5, n)
+        problem = _info_problem(name, list(values))
+        if problem:
+            raise ProtocolError(f"ROBOT_INFO {problem}")
+        return cls(_text(name, "model name"), *values)
+
+
+def _info_problem(name: bytes, arrays: list[np.ndarray]) -> str:
+    """Why these fields make no valid ROBOT_INFO ('' when they do)."""
+    if not 0 < len(name) < 256:
+        return f"model name must be 1..255 bytes, got {len(name)}"
+    n = arrays[0].shape[0]
+    if not 0 < n <= MAX_INFO_JOINTS or any(a.shape != (n,) for a in arrays):
+        return f"limits must be 1..{MAX_INFO_JOINTS} values each, the same count for all"
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        return "limits contain NaN or inf"
+    q_min, q_max, *rates = arrays
+    if not np.all(q_min < q_max):
+        return "q_min must be below q_max on every joint"
+    if not all(np.all(a > 0) for a in rates):
+        return "velocity, acceleration and jerk limits must be positive"
+    return ""
+
+
+MAX_SCENE_STATE_OBJECTS = 64  # objects one SCENE_STATE may carry (a reset's scene's bound)
+MAX_OBJECT_NAME_BYTES = 64  # an object's name in a SCENE_STATE, UTF-8
+QUATERNION_NORM_TOLERANCE = 1e-3  # how far from 1 an orientation's norm may be
+
+
+@dataclass(frozen=True)
+class ObjectPose:
+    """Where one object of the scene is: position (m) and orientation (unit quaternion,
+    x y z w) in the robot's base frame."""
+
+    name: str
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]  # x, y, z, w
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", tuple(map(float, self.position)))
+        object.__setattr__(self, "orientation", tuple(map(float, self.orientation)))
+        problem = _pose_problem(self.name, self.position, self.orientation)
+        if problem:
+            raise ValueError(f"ObjectPose: {problem}")
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """The poses of a simulated scene's objects (published by simulators only, at a
+    modest rate; a real driver has none). For display: a client never acts on them."""
+
+    seq: int
+    time: float  # driver clock, s (the clock of JointState.time)
+    episode: int  # resets served when the poses were read (DriverStatus.episode)
+    objects: tuple[ObjectPose, ...] = ()
+
+    _HEAD: ClassVar[struct.Struct] = struct.Struct("<QdIHxx")
+    _POSE: ClassVar[struct.Struct] = struct.Struct("<7d")
+    KIND: ClassVar[MessageType] = MessageType.SCENE_STATE
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "objects", tuple(self.objects))
+        if len(self.objects) > MAX_SCENE_STATE_OBJECTS:
+            raise ValueError(
+                f"SceneState.objects: at most {MAX_SCENE_STATE_OBJECTS}, got {len(self.objects)}"
+            )
+        names = [o.name for o in self.objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"SceneState.objects: names must differ, got {names}")
+        if not math.isfinite(self.time):
+            raise ValueError(f"SceneState.time must be finite, got {self.time}")
+
+    def encode(self) -> bytes:
+        parts = [self._HEAD.pack(self.seq, self.time, self.episode, len(self.objects))]
+        for o in self.objects:
+            name = o.name.encode("utf-8")
+            parts += [bytes([len(name)]), name, self._POSE.pack(*o.position, *o.orientation)]
+        return _frame(self.KIND, b"".join(parts))
+
+    @classmethod
+    def decode(cls, data: bytes) -> SceneState:
+        payload = _payload(data, cls.KIND)
+        if len(payload) < cls._HEAD.size:
+            raise ProtocolError(f"SCENE_STATE payload truncated: {len(payload)} bytes")
+        seq, t, episode, n = cls._HEAD.unpack_from(payload)
+        if not math.isfinite(t):
+            raise ProtocolError("SCENE_STATE time is NaN or inf")
+        if n > MAX_SCENE_STATE_OBJECTS:
+            raise ProtocolError(
+                f"SCENE_STATE carries at most {MAX_SCENE_STATE_OBJECTS} objects, says {n}"
+            )
+        objects: list[ObjectPose] = []
+        at = cls._HEAD.size
+        for i in range(n):
+            if at >= len(payload):
+                raise ProtocolError(f"SCENE_STATE truncated: {n} objects said, {i} present")
+            m = payload[at]
+            end = at + 1 + m + cls._POSE.size
+            if end > len(payload):
+                raise ProtocolError(f"SCENE_STATE truncated in object {i}")
+            name = _text(payload[at + 1 : at + 1 + m], f"SCENE_STATE object {i}'s name")
+            values = cls._POSE.unpack_from(payload, at + 1 + m)
+            problem = _pose_problem(name, values[:3], values[3:])
+            if problem:
+                raise ProtocolError(f"SCENE_STATE object {i}: {problem}")
+            objects.append(ObjectPose(name, values[:3], values[3:]))
+            at = end
+        if at != len(payload):
+            raise ProtocolError(
+                f"SCENE_STATE of {n} objects ends at byte {at}, payload has {len(payload)}"
+            )
+        if len({o.name for o in objects}) != n:
+            raise ProtocolError("SCENE_STATE names an object twice")
+        return cls(seq=seq, time=t, episode=episode, objects=tuple(objects))
+
+
+def object_name_problem(name: str) -> str:
+    """Why a SCENE_STATE cannot carry this object name ('' when it can)."""
+    if not isinstance(name, str):
+        return f"name must be a string, got {type(name).__name__}"
+    size = len(name.encode("utf-8"))
+    if not 0 < size <= MAX_OBJECT_NAME_BYTES:
+        return f"name must be 1..{MAX_OBJECT_NAME_BYTES} bytes of UTF-8, got {size}"
+    if not name.isprintable():
+        return f"name {name!r} holds a character that does not print"
+    return ""
+
+
+def _pose_problem(name: str, position: tuple, orientation: tuple) -> str:
+    """Why these fields make no valid object pose ('' when they do)."""
+    problem = object_name_problem(name)
+    if problem:
+        return problem
+    if len(position) != 3 or len(orientation) != 4:
+        return "position needs 3 numbers and orientation 4"
+    if not all(map(math.isfinite, (*position, *orientation))):
+        return f"pose of {name!r} contains NaN or inf"
+    norm = math.hypot(*orientation)
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        return f"orientation of {name!r} is no unit quaternion (norm {norm:.6g})"
+    return ""
+
+
+Message = (
+    JointState
+    | JointVelocityCommand
+    | CameraFrame
+    | DriverStatus
+    | ResetRequest
+    | ResetReply
+    | RobotInfo
+    | SceneState
+)
 
 _DECODERS: dict[MessageType, type] = {
     m.KIND: m
-    for m in (JointState, JointVelocityCommand, CameraFrame, DriverStatus, ResetRequest, ResetReply)
+    for m in (
+        JointState,
+        JointVelocityCommand,
+        CameraFrame,
+        DriverStatus,
+        ResetRequest,
+        ResetReply,
+        RobotInfo,
+        SceneState,
+    )
 }
 
 

@@ -3,7 +3,7 @@
 Threads and processes, and who owns what:
 - the physics loop (the caller of :meth:`SimDriver.run`) owns the PyBullet client: it
   steps at 240 Hz, applies commands, runs the watchdog, serves resets and publishes the
-  joint states and status;
+  joint states, the status and the scene's object poses;
 - Zenoh's threads decode commands and reset queries and hand them to the physics loop;
 - a camera thread asks the physics loop for a pose snapshot at the camera rate, has the
   render process (``renderer.py``) draw it, and publishes the frames.
@@ -23,8 +23,9 @@ import numpy as np
 import pybullet as pb
 import zenoh
 
-from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits
+from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits, robot_info_from_limits
 from civil.runtime.protocol import (
+    MAX_SCENE_STATE_OBJECTS,
     CameraFrame,
     DriverMode,
     DriverStatus,
@@ -32,9 +33,12 @@ from civil.runtime.protocol import (
     JointState,
     JointVelocityCommand,
     Keys,
+    ObjectPose,
     ProtocolError,
     ResetReply,
     ResetRequest,
+    SceneState,
+    object_name_problem,
     parse_document,
 )
 from civil.runtime.smoothing import VelocityTracker
@@ -69,6 +73,7 @@ class DriverConfig:
     physics_hz: float = PHYSICS_HZ
     state_hz: float = 120.0
     status_hz: float = 10.0
+    scene_hz: float = 24.0  # object poses (SCENE_STATE): every 10th physics tick at 240 Hz
     camera_hz: float = 10.0
     cameras: bool = True
     gui: bool = False
@@ -76,15 +81,16 @@ class DriverConfig:
 
     def __post_init__(self) -> None:
         Keys(self.robot)  # validates the name
-        for name in ("physics_hz", "state_hz", "status_hz", "camera_hz"):
+        for name in ("physics_hz", "state_hz", "status_hz", "scene_hz", "camera_hz"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ValueError(f"DriverConfig.{name} must be a positive number, got {value!r}")
-        if self.state_hz > self.physics_hz:
-            raise ValueError(
-                f"DriverConfig.state_hz ({self.state_hz}) cannot exceed "
-                f"physics_hz ({self.physics_hz})"
-            )
+        for name in ("state_hz", "scene_hz"):
+            if getattr(self, name) > self.physics_hz:
+                raise ValueError(
+                    f"DriverConfig.{name} ({getattr(self, name)}) cannot exceed "
+                    f"physics_hz ({self.physics_hz})"
+                )
 
 
 @dataclass
@@ -94,9 +100,16 @@ class DriverStats:
     wall_time_s: float = 0.0
     overruns: int = 0  # physics ticks that started late by more than one period
     states_published: int = 0
+    scenes_published: int = 0  # SCENE_STATE messages
     frames_published: int = 0
     commands_received: int = 0
-    commands_dropped: int = 0
+    commands_malformed: int = 0  # dropped as not decodable
+    # Commands that never arrived, counted from the seq jumps between consecutive arrivals
+    # of one sender (a seq that goes back is a restarted sender: counting starts again).
+    commands_missed: int = 0
+    # Commands that arrived and were never acted on: a newer one came before the physics
+    # tick read it (the runtime commands at 250 Hz, physics ticks at physics_hz).
+    commands_superseded: int = 0
     resets: int = 0
     tick_lateness_s: list[float] = field(default_factory=list, repr=False)
     command_latency_s: list[float] = field(default_factory=list, repr=False)
@@ -176,14 +189,22 @@ class SimDriver:
         self._last_cmd_seq = -1
         self._cmd: JointVelocityCommand | None = None
         self._cmd_received = 0.0
+        self._arrived_seq = -1  # the seq of the newest command that arrived (Zenoh's thread)
+        self._taken = 0  # commands received when the physics tick last took one
         self._state_seq = 0
         self._status_seq = 0
+        self._scene_seq = 0
+        self._scene_bodies: list[tuple[str, int]] = []  # what SCENE_STATE carries
+        self._scene_bodies_version = -1
 
         self._session = open_listening_session(config.zenoh)
         self._state_pub = self._session.declare_publisher(
             self.keys.state, congestion_control=zenoh.CongestionControl.DROP
         )
         self._status_pub = self._session.declare_publisher(self.keys.status)
+        self._scene_pub = self._session.declare_publisher(
+            self.keys.scene, congestion_control=zenoh.CongestionControl.DROP
+        )
         self._frame_pubs = {
             cam.name: self._session.declare_publisher(
                 self.keys.camera(cam.name), congestion_control=zenoh.CongestionControl.DROP
@@ -197,6 +218,10 @@ class SimDriver:
             on_message=self._on_command,
         )
         self._reset_q = self._session.declare_queryable(self.keys.reset, self._on_reset)
+        info = robot_info_from_limits("panda", config.limits).encode()
+        self._info_q = self._session.declare_queryable(
+            self.keys.info, lambda query: query.reply(query.key_expr, info)
+        )
         self._alive = self._session.liveliness().declare_token(self.keys.alive)
         self._render: RenderProcess | None = None
         self._camera_thread: threading.Thread | None = None
@@ -218,7 +243,7 @@ class SimDriver:
             self._camera_thread.start()
         start = time.perf_counter()
         next_tick = start
-        next_state = next_status = 0.0
+        next_state = next_status = next_scene = 0.0
         try:
             while not self._stop.is_set():
                 now = time.perf_counter()
@@ -233,6 +258,9 @@ class SimDriver:
                 if sim_t >= next_status:
                     self._publish_status()
                     next_status += 1.0 / self.config.status_hz
+                if sim_t >= next_scene:
+                    self._publish_scene()
+                    next_scene += 1.0 / self.config.scene_hz
                 next_tick += self._dt
                 delay = next_tick - time.perf_counter()
                 if len(self.stats.tick_lateness_s) < _MAX_SAMPLES:
@@ -262,8 +290,13 @@ class SimDriver:
             self._render.close()
         counter = self._commands.counter
         self.stats.commands_received = counter.received
-        self.stats.commands_dropped = counter.dropped
-        for closer in (self._alive.undeclare, self._reset_q.undeclare, self._commands.close):
+        self.stats.commands_malformed = counter.dropped
+        for closer in (
+            self._alive.undeclare,
+            self._info_q.undeclare,
+            self._reset_q.undeclare,
+            self._commands.close,
+        ):
             with contextlib.suppress(zenoh.ZError):
                 closer()
         self._session.close()
@@ -292,6 +325,9 @@ class SimDriver:
             )
             if cmd.seq > self._last_cmd_seq or stale:
                 self._cmd, self._cmd_received, self._last_cmd_seq = cmd, received, cmd.seq
+            arrived = self._commands.counter.received
+            self.stats.commands_superseded += max(0, arrived - self._taken - 1)
+            self._taken = arrived
         if self._cmd is None:
             return np.zeros(N_JOINTS)
         # The ttl is clamped to the protocol's maximum: one command with a huge ttl and then
@@ -348,6 +384,7 @@ class SimDriver:
         self._cmd = None
         self._cmd_received = time.monotonic()
         self._last_cmd_seq = -1
+        self._taken = self._commands.counter.received
         self._gripper_closed = gripper_closed
         self._tripped = False
         self._episode += 1
@@ -367,6 +404,34 @@ class SimDriver:
         self._state_pub.put(msg.encode())
         self.stats.states_published += 1
 
+    def _publish_scene(self) -> None:
+        """The scene's object poses, in the base frame (the base stands at the world's
+        origin, unrotated). Objects whose names SCENE_STATE cannot carry are left out."""
+        if self._scene_bodies_version != self._scene_version:
+            self._scene_bodies = []
+            for name, body in self.world.objects.items():
+                problem = object_name_problem(name)
+                if len(self._scene_bodies) >= MAX_SCENE_STATE_OBJECTS:
+                    problem = f"more than {MAX_SCENE_STATE_OBJECTS} objects"
+                if problem:
+                    log.warning("object %.80r is left out of the scene's poses: %s", name, problem)
+                else:
+                    self._scene_bodies.append((name, body))
+            self._scene_bodies_version = self._scene_version
+        poses = []
+        for name, body in self._scene_bodies:
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=self._client)
+            try:
+                poses.append(ObjectPose(name, pos, orn))
+            except ValueError as exc:  # a body the physics lost (NaN): shown no more
+                log.debug("scene pose left out: %s", exc)
+        self._scene_seq += 1
+        msg = SceneState(
+            seq=self._scene_seq, time=self.stats.sim_time_s, episode=self._episode, objects=poses
+        )
+        self._scene_pub.put(msg.encode())
+        self.stats.scenes_published += 1
+
     def _publish_status(self) -> None:
         success = self._detector.update(self.world) if self._detector is not None else False
         self._status_seq += 1
@@ -384,6 +449,9 @@ class SimDriver:
     # ------------------------------------------------------------ Zenoh threads
 
     def _on_command(self, cmd: JointVelocityCommand) -> None:
+        if self._arrived_seq >= 0 and cmd.seq > self._arrived_seq + 1:
+            self.stats.commands_missed += cmd.seq - self._arrived_seq - 1
+        self._arrived_seq = cmd.seq
         if len(self.stats.command_latency_s) < _MAX_SAMPLES:
             self.stats.command_latency_s.append(time.time() - cmd.time)
 
@@ -455,8 +523,9 @@ class SimDriver:
             delay = next_frame - time.monotonic()
             if delay > 0:
                 self._stop.wait(delay)
-            else:
+            elif delay < -period:  # far behind: start the schedule again from now
                 next_frame = time.monotonic()
+            # else a little late: the next frame comes at once, keeping the rate on average
 
 
 MAX_SCENE_OBJECTS = 64  # objects in one reset document's scene

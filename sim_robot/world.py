@@ -63,6 +63,13 @@ STATIC_UP = (0.0, 0.0, 1.0)
 EGO_OFFSET = (0.05, 0.0, 0.03)  # m, in the hand frame
 
 
+def hand_from_ego_camera() -> np.ndarray:
+    """4x4 hand-from-camera transform of the hand camera (OpenCV axes): its mount, what
+    :meth:`World.ego_camera_pose` composes with the hand's pose."""
+    eye = np.asarray(EGO_OFFSET, dtype=float)
+    return look_at(tuple(eye), tuple(eye + np.array([0.0, 0.0, 1.0])), (1.0, 0.0, 0.0))
+
+
 def look_at(eye: tuple, target: tuple, up: tuple) -> np.ndarray:
     """4x4 world-from-camera transform, camera axes in OpenCV convention
     (x right, y down, z forward)."""

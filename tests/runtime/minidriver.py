@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from civil.runtime.limits import FRANKA, robot_info_from_limits
 from civil.runtime.protocol import (
     MAX_TTL_S,
     CameraFrame,
@@ -25,6 +26,7 @@ from civil.runtime.protocol import (
     Keys,
     ResetReply,
     ResetRequest,
+    RobotInfo,
 )
 from civil.runtime.transport import ZenohSettings, free_endpoint, open_listening_session
 
@@ -39,13 +41,15 @@ class Received:
 
 class MiniDriver:
     """Publishes states at 100 Hz, frames at 10 Hz and its status at 10 Hz and on change;
-    answers resets with ``reply(request)`` (default: ok, ``"loaded"``)."""
+    answers resets with ``reply(request)`` (default: ok, ``"loaded"``) and ``civil/<robot>/
+    info`` with ``info`` (default: the Panda's limits; None: no info queryable)."""
 
     def __init__(
         self,
         robot: str,
         reply: Callable[[ResetRequest, int], ResetReply] | None = None,
         cameras: tuple[str, ...] = ("static", "ego"),
+        info: RobotInfo | str | None = "panda",
     ) -> None:
         self.keys = Keys(robot)
         self.settings = ZenohSettings(endpoint=free_endpoint(), connect_timeout_s=20.0)
@@ -66,6 +70,14 @@ class MiniDriver:
         self._frame_pubs = {c: self.session.declare_publisher(self.keys.camera(c)) for c in cameras}
         self._cmd_sub = self.session.declare_subscriber(self.keys.command, self._on_command)
         self._reset_q = self.session.declare_queryable(self.keys.reset, self._on_reset)
+        if info == "panda":
+            info = robot_info_from_limits("panda", FRANKA)
+        self._info = None if info is None else info.encode()
+        self._info_q = (
+            None
+            if self._info is None
+            else self.session.declare_queryable(self.keys.info, self._on_info)
+        )
         self._token = self.session.liveliness().declare_token(self.keys.alive)
         self._seq = {"state": 0, "status": 0, "frame": 0}
         self._threads = [
@@ -102,6 +114,9 @@ class MiniDriver:
             self.received.append(Received(cmd, time.monotonic()))
             if self.mode is DriverMode.IDLE:
                 self.mode = DriverMode.RUNNING
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, self._info)
 
     def _on_reset(self, query: zenoh.Query) -> None:
         request = ResetRequest.decode(query.payload.to_bytes())

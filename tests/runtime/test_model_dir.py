@@ -47,6 +47,8 @@ def _set(path: str, value):
         (_set("common.cameras.static.width", 0), "width must be an integer from 1"),
         (_set("common.cameras.ego.height", "84"), "height must be an integer"),
         (_set("common.cameras.static.K", [[1, 0], [0, 1]]), "K must be a 3x3"),
+        (_set("common.cameras.ego.hand_from_camera", [[1, 0], [0, 1]]), "hand_from_camera must"),
+        (_set("common.cameras.static.world_from_camera", "eye"), "world_from_camera must"),
         (_set("common.history", 9), "the history needs (1, 10, n)"),
         (_set("common.history", -1), "history must be an integer from 0"),
         (_set("common.history", True), "history must be an integer"),

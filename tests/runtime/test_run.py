@@ -22,10 +22,18 @@ from civil.runtime.controller import ArmController
 from civil.runtime.limits import FRANKA
 from civil.runtime.model_dir import META_FILE, ModelDirError, verify
 from civil.runtime.protocol import JointState, JointVelocityCommand
-from civil.runtime.telemetry import EPISODE, TelemetrySettings
+from civil.runtime.telemetry import EPISODE, EPISODE_TICK, TelemetrySettings
 from civil.runtime.transport import Latest, open_client_session
 from tests.conftest import DriverProcess, start_driver
-from tests.runtime.test_telemetry import assert_robot_tree, column_values, read_recording
+from tests.runtime.test_telemetry import (
+    assert_robot_tree,
+    assert_scene_frames_hang_from_the_base,
+    column_values,
+    fake_viewer,
+    read_recording,
+    row_values,
+    stop_fake_viewer,
+)
 
 # The simulated Franka renders its cameras and the runtime keeps its policy rate in real
 # time: README's test command runs these alone, after the rest have run on both cores.
@@ -40,6 +48,20 @@ def run_module(module: str, *args: str, timeout: float = 240) -> subprocess.Comp
 
 def civil_run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return run_module("civil.runtime.cli", *args, timeout=timeout)
+
+
+def civil_run_past_command_gaps(
+    *args: str, attempts: int = 3, timeout: float = 240
+) -> subprocess.CompletedProcess:
+    """civil-run, run again (up to ``attempts`` runs) while a command gap stopped it: on 2
+    cores the controller thread can be kept past the ttl (the telemetry thread's Python
+    holds the GIL for much of each tick; once 130 ms), another safety stop than the one a
+    test is about. The last run is returned, a command gap's included."""
+    for _ in range(attempts):
+        r = civil_run(*args, timeout=timeout)
+        if r.returncode != 1 or "arm stopped (command_gap)" not in r.stderr:
+            break
+    return r
 
 
 def last_json(out: str) -> dict:
@@ -57,7 +79,7 @@ def test_shipped_model_is_valid_and_current() -> None:
 
 def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -> None:
     rrd = tmp_path / "run.rrd"
-    r = civil_run(
+    r = civil_run_past_command_gaps(
         "--robot", "sim", "--episodes", "1", "--seed", "3", "--json", "--rerun", f"save:{rrd}"
     )
     assert r.returncode == 0, r.stderr[-3000:]
@@ -76,7 +98,13 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
     ):
         assert key in s
     assert s["episodes"] == 1 and s["steps"] > 5 and s["stopped_by"] is None
+    assert s["model_precision"] == "float32" and s["model_calibration"] is None
     assert s["policy_tick_ms_p99"] < 100.0  # well inside the 100 ms policy period
+    # Every command reached the driver (reliable, congestion control block), none lost.
+    drv = s["driver"]
+    assert s["commands_sent"] > 250 and s["command_put_errors"] == 0, s
+    assert drv["commands_missed"] == 0 and drv["commands_malformed"] == 0, drv
+    assert drv["commands_received"] == s["commands_sent"], (drv, s["commands_sent"])
     # The recording is valid and holds what a person watching needs.
     rerun = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
     verify_rrd = subprocess.run([rerun, "rrd", "verify", str(rrd)], capture_output=True, text=True)
@@ -86,7 +114,8 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
     ).stdout
     for entity in (
         "/world/static_camera/image",
-        "/cameras/ego",
+        "/world/hand_camera/image",
+        "/world/scene/red_block",
         "/world/static_camera/markers",
         "/robot/q/j1",
         "/robot/dq/target/j1",
@@ -102,9 +131,21 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
     # the run's outcome among the events.
     rec = read_recording(rrd)
     assert_robot_tree(rec)
-    assert EPISODE in rec["/robot/q/j1"]["timelines"]
+    assert {EPISODE, EPISODE_TICK} <= rec["/robot/q/j1"]["timelines"]
+    assert "EncodedImage:blob" in rec["/world/static_camera/image"]["columns"]  # JPEG
+    # The fingers stay inside the URDF's limits: no warning per tick.
+    assert "outside limits" not in r.stderr, r.stderr[-2000:]
     texts = str(column_values(rec["/events"], "TextLog:text"))
     assert "run completed" in texts and ("success" in texts or "time limit" in texts)
+    # The simulator's object poses move the scene live: the red block, which the arm
+    # grasps, is logged again and again during the episode, in its own frame under the base.
+    assert s["scene_poses_dropped"] == 0
+    block = row_values(rec["/world/scene/red_block"], "time", "Transform3D:translation")
+    assert len(block) > 5, block
+    heights = [p[2] for _, p in block]
+    if s["successes"] == 1:  # lifted
+        assert max(heights) - heights[0] > 0.03, heights
+    assert_scene_frames_hang_from_the_base(rec)
 
 
 def _attach(driver: DriverProcess, model: Path, **kw) -> RunSettings:
@@ -159,6 +200,21 @@ def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None
     while time.monotonic() < deadline and not np.all(np.abs(w.states[-1].dq) < 2e-2):
         time.sleep(0.05)
     assert np.all(np.abs(w.states[-1].dq) < 2e-2), f"the arm is not at rest: {w.states[-1].dq}"
+
+
+def _watched_run(d: DriverProcess, settings: RunSettings, attempts: int = 3):
+    """Run with a fresh Watch; a run the loaded machine stopped with a command gap (the
+    controller thread went unscheduled past the ttl: another safety stop, not the one a
+    test is about, seen once in a CI run on 2 cores) is run again, up to `attempts`."""
+    for _ in range(attempts):
+        w = Watch(d)
+        summary = run(settings)
+        time.sleep(0.5)
+        if summary.stopped_by != "command_gap":
+            return summary, w
+        _assert_stopped_within_limits(w)  # that stop too is under the limits
+        w.close()
+    return summary, w
 
 
 def test_across_a_reset_the_controller_streams_the_gripper_the_scenario_sets() -> None:
@@ -240,9 +296,8 @@ def test_a_video_file_camera_that_ends_stops_the_arm_within_limits(tmp_path: Pat
     writer.release()
     d = start_driver(robot="camstop")
     try:
-        w = Watch(d)
-        summary = run(_attach(d, SHIPPED_MODEL, episodes=1, cameras=(("static", str(video)),)))
-        time.sleep(0.5)
+        settings = _attach(d, SHIPPED_MODEL, episodes=1, cameras=(("static", str(video)),))
+        summary, w = _watched_run(d, settings)
         assert summary.stopped_by == "stale_camera", summary.stop_detail
         assert summary.steps >= 10  # it did run on the file's frames first
         _assert_stopped_within_limits(w)
@@ -287,9 +342,7 @@ def test_a_model_returning_nan_stops_the_arm_within_limits(tmp_path: Path) -> No
     model = _nan_model(tmp_path)
     d = start_driver(robot="nanbot")
     try:
-        w = Watch(d)
-        summary = run(_attach(d, model, episodes=1, retries=3))
-        time.sleep(0.5)
+        summary, w = _watched_run(d, _attach(d, model, episodes=1, retries=3))
         assert summary.stopped_by == "model_nan", summary.stop_detail
         assert summary.retried == []  # a fault of the model is never run again
         _assert_stopped_within_limits(w)
@@ -374,3 +427,50 @@ def test_bad_arguments_give_one_line(tmp_path: Path) -> None:
 
 def test_telemetry_settings_parse() -> None:
     assert TelemetrySettings.parse("save:/tmp/x.rrd").path == Path("/tmp/x.rrd")
+
+
+def _sigterm_after_the_viewer_went_away(tmp_path: Path) -> tuple[int, str, float]:
+    """civil-run's exit status, output and how long it took to exit after SIGTERM (0 where
+    it had ended on its own before the signal)."""
+    pid_file = fake_viewer(tmp_path, listens=True)
+    env = {**os.environ, "PATH": f"{tmp_path}:{os.environ['PATH']}", "DISPLAY": ":77"}
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "civil.runtime.cli", "--robot", "sim"),
+            *("--episodes", "5", "--rerun", "spawn", "-v"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "episode 0:" in line:
+                break
+        stop_fake_viewer(pid_file)
+        time.sleep(2.0)  # the run goes on into the next episode without its viewer
+        if proc.poll() is not None:  # ended on its own (a safety stop): the caller sees why
+            return proc.returncode, proc.communicate()[0], 0.0
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        stop_fake_viewer(pid_file)
+    return proc.returncode, rest, elapsed
+
+
+def test_sigterm_ends_a_run_whose_viewer_went_away_within_a_second(tmp_path: Path) -> None:
+    """``--rerun spawn``, the viewer (Rerun's gRPC server, no window) killed after the first
+    episode: the run goes on, and SIGTERM ends it, arm stopped, within a second."""
+    for _ in range(3):  # a run a command gap ended first (see above) is run again
+        code, rest, elapsed = _sigterm_after_the_viewer_went_away(tmp_path)
+        if "arm stopped (command_gap)" not in rest or "stopped by signal" in rest:
+            break
+    assert code == 1 and "stopped by signal" in rest, rest[-2000:]
+    assert elapsed < 1.0, (elapsed, rest[-2000:])

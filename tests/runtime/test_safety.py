@@ -345,3 +345,41 @@ def test_a_camera_that_never_sends_is_named_in_one_line() -> None:
         assert err.count("\n") == 1 and "['ego']" in err, err
     finally:
         d.close()
+
+
+def test_a_driver_whose_robot_has_another_joint_count_is_refused_before_anything_moves() -> None:
+    """ROBOT_INFO of a six-joint arm: one line naming the mismatch, exit 2, no command."""
+    from civil.runtime.protocol import RobotInfo
+
+    six = RobotInfo("six", *(np.full(6, v) for v in (-1.0, 1.0, 1.0, 5.0, 100.0)))
+    d = MiniDriver("sixjoints", info=six)
+    try:
+        proc = civil_run_attached(d, "--episodes", "1")
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2, err[-2000:]
+        assert "has 6 joints, this runtime drives 7" in err and "Traceback" not in err, err
+        assert err.strip().count("\n") == 0, err
+        assert d.commands() == []
+    finally:
+        d.close()
+
+
+def test_the_runtime_plans_within_the_drivers_stricter_velocity_limits() -> None:
+    """A driver that says its joints go at most 0.15 rad/s (a speed fraction it was started
+    with): every command the runtime sends stays within it, and the arm does move."""
+    from dataclasses import replace
+
+    from civil.runtime.limits import robot_info_from_limits
+
+    slow = replace(FRANKA, dq_max=np.full(7, 0.15))
+    d = MiniDriver("slowarm", info=robot_info_from_limits("slow", slow))
+    try:
+        proc = civil_run_attached(d, "--episodes", "1")
+        when_commanding(d, 250, lambda: os.kill(proc.pid, signal.SIGINT))
+        _, err = proc.communicate(timeout=120)
+        speeds = np.array([np.abs(r.command.dq).max() for r in d.commands()])
+        assert len(speeds) >= 250, err[-2000:]
+        assert speeds.max() <= 0.15 + 1e-9, speeds.max()
+        assert speeds.max() > 0.05  # the policy moved the arm, within the driver's limits
+    finally:
+        d.close()

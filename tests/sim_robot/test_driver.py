@@ -21,6 +21,7 @@ from civil.runtime.protocol import (
     JointState,
     JointVelocityCommand,
     ProtocolError,
+    SceneState,
 )
 from civil.runtime.transport import Latest
 from civil.sim_robot.driver import parse_reset
@@ -81,16 +82,24 @@ def test_states_and_frames_at_the_configured_rates(driver: DriverProcess, sessio
     states = Recorder(session, driver.keys.state, JointState.decode)
     static = Recorder(session, driver.keys.camera("static"), CameraFrame.decode)
     ego = Recorder(session, driver.keys.camera("ego"), CameraFrame.decode)
+    # The steady rates: from the first frame on (the render process may still be starting
+    # when the driver's first joint state comes).
+    deadline = time.monotonic() + 60.0
+    while not (static.times and ego.times) and time.monotonic() < deadline:
+        time.sleep(0.05)
     time.sleep(0.5)
+    # Over 6 s: the renderer's rate dips for a second at a time (8-9 frames in one second
+    # on an idle machine, the two cameras take about half a core at 10 Hz).
+    window = 6.0
     t0 = time.monotonic()
-    time.sleep(3.0)
+    time.sleep(window)
     t1 = time.monotonic()
     n_state = len([t for t in states.times if t0 <= t < t1])
     n_static = len([t for t in static.times if t0 <= t < t1])
     n_ego = len([t for t in ego.times if t0 <= t < t1])
-    assert 120 * 3 * 0.8 <= n_state <= 120 * 3 * 1.2
-    assert 10 * 3 * 0.8 <= n_static <= 10 * 3 * 1.2
-    assert 10 * 3 * 0.8 <= n_ego <= 10 * 3 * 1.2
+    assert 120 * window * 0.8 <= n_state <= 120 * window * 1.2
+    assert 10 * window * 0.8 <= n_static <= 10 * window * 1.2, n_static
+    assert 10 * window * 0.8 <= n_ego <= 10 * window * 1.2, n_ego
     f = static.items[-1]
     assert (f.height, f.width, f.pixels.shape) == (200, 200, (200, 200, 3))
     assert ego.items[-1].pixels.shape == (84, 84, 3)
@@ -229,23 +238,31 @@ def test_terminating_the_render_process_ends_a_render_waiting_on_it() -> None:
     client = pb.connect(pb.DIRECT)
     poses = World.create(client, scene).poses()
     pb.disconnect(client)
-    render = RenderProcess(scene)
-    raised: list[BaseException] = []
+    # An attempt whose first frame came before the terminate (a fast start) shows nothing:
+    # it is tried again, up to 5 times.
+    for _ in range(5):
+        render = RenderProcess(scene)
+        raised: list[BaseException] = []
+        rendered: list[bool] = []
 
-    def first_frame() -> None:
-        try:
-            render.render(poses)
-        except (EOFError, OSError) as exc:
-            raised.append(exc)
+        def first_frame(render=render, raised=raised, rendered=rendered) -> None:
+            try:
+                render.render(poses)
+                rendered.append(True)
+            except (EOFError, OSError) as exc:
+                raised.append(exc)
 
-    waiter = threading.Thread(target=first_frame)
-    waiter.start()
-    time.sleep(0.05)  # the process is still importing, the thread blocked on its first frame
-    t0 = time.monotonic()
-    render.terminate()
-    waiter.join(timeout=2.0)
-    took = time.monotonic() - t0
-    render.close()
+        waiter = threading.Thread(target=first_frame)
+        waiter.start()
+        time.sleep(0.01)  # the process is still starting, the thread blocked on its frame
+        t0 = time.monotonic()
+        render.terminate()
+        waiter.join(timeout=2.0)
+        took = time.monotonic() - t0
+        render.close()
+        if not rendered:
+            break
+    assert not rendered, "every render process drew its first frame within 10 ms"
     assert not waiter.is_alive() and len(raised) == 1
     assert not render.alive
     assert took < 0.5
@@ -267,6 +284,48 @@ def test_reset_accepts_a_task_scenario(driver: DriverProcess, session) -> None:
     doc["target"] = "purple cow"
     bad = reset(session, driver.keys, json.dumps(doc), seq=8)
     assert not bad.ok and "purple cow" in bad.message
+
+
+def test_scene_states_follow_a_lifted_object_and_the_next_scene(
+    driver: DriverProcess, session
+) -> None:
+    """SCENE_STATE at its rate, stamped with the episode: the held red block of a stack
+    scenario rises as the arm lifts it while the others stay; after the next reset, the
+    next scene's objects where it put them."""
+    from civil.sim_robot.tasks import sample_scenario
+
+    scenes = Recorder(session, driver.keys.scene, SceneState.decode)
+    scenario = sample_scenario("stack", "test", 4)
+    reply = reset(session, driver.keys, scenario.to_json(), seq=11)
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    dq = np.zeros(7)
+    dq[1] = -0.4  # the shoulder lifts the arm
+    stream(session, driver.keys.command, dq, 1.0, gripper=1.0)
+    lifted = [m for m in scenes.since(t0) if m.episode == reply.episode]
+    assert 24 * 0.7 <= len(lifted) <= 24 * 1.3, len(lifted)  # 24 Hz for 1 s
+    assert [m.seq for m in lifted] == sorted(m.seq for m in lifted)
+    assert np.all(np.diff([m.time for m in lifted]) > 0)
+    names = [o.name for o in scenario.scene.objects]
+    assert all([o.name for o in m.objects] == names for m in lifted)
+
+    def pose(m: SceneState, name: str) -> np.ndarray:
+        return np.array(next(o.position for o in m.objects if o.name == name))
+
+    first, last = lifted[0], lifted[-1]
+    assert pose(last, "red block")[2] - pose(first, "red block")[2] > 0.05
+    for other in (n for n in names if n != "red block"):
+        np.testing.assert_allclose(pose(last, other), pose(first, other), atol=2e-3)
+    quaternion = np.array(last.objects[0].orientation)
+    assert abs(np.linalg.norm(quaternion) - 1.0) < 1e-6
+
+    scene = Scene(name="next", objects=(ObjectSpec("cube", position=(0.45, -0.15, 0.025)),))
+    reply = reset(session, driver.keys, scene.to_json(), seq=12)
+    t1 = time.monotonic()
+    time.sleep(0.5)
+    after = [m for m in scenes.since(t1) if m.episode == reply.episode]
+    assert after and all([o.name for o in m.objects] == ["cube"] for m in after)
+    np.testing.assert_allclose(pose(after[-1], "cube"), (0.45, -0.15, 0.025), atol=2e-3)
 
 
 def test_a_huge_ttl_is_clamped_to_the_protocol_maximum(driver: DriverProcess, session) -> None:
