@@ -15,8 +15,9 @@ End to end: the wall time of ``civil-train DATA --preset fast`` per method, as a
 it (a subprocess), with each phase's time from the checkpoint's history: phase 1's
 end-to-end epochs, its policy epochs on cached features (where the recipe has them), and
 phase 2. Beside it, quick estimates of the recipe and of the shorter schedules under trial
-(``TRIALS``): ``--baseline-epochs`` phase-1 epochs and one phase-2 epoch of each, their
-median times extrapolated to its own epochs (marked as such), side by side in one run.
+(``TRIALS``): a short training of ``--baseline-epochs`` epochs of each kind (end to end,
+on cached features, phase 2), extrapolated to the schedule's own epochs (marked as
+such), side by side in one run.
 ``--baseline-only`` skips the whole runs.
 """
 
@@ -37,21 +38,23 @@ import numpy as np
 import torch
 
 from civil.trainer.checkpoint import load_checkpoint
-from civil.trainer.config import TrainConfig, preset
+from civil.trainer.config import TrainConfig, preset, with_settings
 from civil.trainer.data import Frames, make_batch
 from civil.trainer.device import Device, cpu_capability, native_bf16
 from civil.trainer.features import encode
 from civil.trainer.losses import Phase1, Phase2
 from civil.trainer.model import CivilModel
 
-# Shorter schedules under trial (docs/research/r32.md), timed beside the recipe: the
-# settings civil-train gets with --set.
+# Schedules timed beside the recipe (the settings civil-train gets with --set): the one
+# the recipe replaced (docs/decisions.md), for the speed-up side by side.
 TRIALS = {
-    "35 + 10 cosine, strides 2211": {
-        "train.epochs": 35,
-        "train.phase2_epochs": 10,
-        "train.lr_schedule": "cosine",
-        "model.cnn_strides": "2,2,1,1",
+    "30th round's (100 + 20 end to end)": {
+        "train.epochs": 100,
+        "train.encoder_epochs": 0,
+        "train.phase2_epochs": 20,
+        "train.lr_schedule": "halving",
+        "train.first_window_weight": 10,
+        "model.cnn_strides": "2,1,2,1",
     },
 }
 
@@ -199,23 +202,43 @@ def end_to_end(data: Path, method: str, demos: int, threads: int) -> dict[str, f
 def extrapolated(
     data: Path, method: str, demos: int, threads: int, epochs: int, recipe: dict[str, object]
 ) -> dict[str, float]:
-    """The fast recipe with ``recipe``'s settings (its own epochs: ``train.epochs`` and
-    ``train.phase2_epochs``), timed over ``epochs`` phase-1 epochs and one phase-2 epoch,
-    their median times extrapolated to the recipe's epochs."""
-    cfg = preset("fast", method)
-    full = {
-        1: int(recipe.get("train.epochs", cfg.epochs)),
-        2: int(recipe.get("train.phase2_epochs", cfg.phase2_epochs)),
+    """The fast recipe with ``recipe``'s settings, timed over a short training of the same
+    kinds of epoch and extrapolated to the recipe's own counts: ``epochs`` end-to-end
+    epochs (median), as many on cached features where the recipe has them, and two of
+    phase 2 (where the method has it). The first cached epoch and the first phase-2 epoch
+    carry the encoding of the cache, once: each counts once, the second for the rest."""
+    cfg = with_settings(preset("fast", method), [f"{k}={v}" for k, v in recipe.items()])
+    joint = cfg.encoder_epochs or cfg.epochs
+    short = {
+        **recipe,
+        "train.epochs": 2 * epochs if cfg.encoder_epochs else epochs,
+        "train.encoder_epochs": epochs if cfg.encoder_epochs else 0,
+        "train.phase2_epochs": 2,
     }
-    short = {**recipe, "train.epochs": epochs, "train.phase2_epochs": 1}
     _, h, _ = _civil_train(data, method, demos, threads, short)
     ends = [0.0, *h["seconds"]]
-    per: dict[int, list[float]] = {1: [], 2: []}
-    for i, phase in enumerate(h["phase"]):
-        per[phase].append(ends[i + 1] - ends[i])
-    p1 = statistics.median(per[1]) * full[1]
-    p2 = statistics.median(per[2]) * full[2] if per[2] else 0.0
-    return {"wall_s": p1 + p2, "phase1_end_to_end_s": p1, "phase1_policy_s": 0.0, "phase2_s": p2}
+    e2e, cached, p2 = [], [], []
+    for i, (phase, epoch) in enumerate(zip(h["phase"], h["epoch"], strict=True)):
+        dt = ends[i + 1] - ends[i]
+        if phase == 2:
+            p2.append(dt)
+        elif cfg.encoder_epochs and epoch >= epochs:
+            cached.append(dt)
+        else:
+            e2e.append(dt)
+
+    def first_then(times: list[float], n: int) -> float:
+        return times[0] + (n - 1) * times[-1] if times and n else 0.0
+
+    t_e2e = statistics.median(e2e) * joint
+    t_cached = first_then(cached, cfg.policy_epochs)
+    t_p2 = first_then(p2, cfg.phase2_epochs if cfg.switches.phase2 else 0)
+    return {
+        "wall_s": t_e2e + t_cached + t_p2,
+        "phase1_end_to_end_s": t_e2e,
+        "phase1_policy_s": t_cached,
+        "phase2_s": t_p2,
+    }
 
 
 def main() -> None:

@@ -20,6 +20,8 @@ from typing import Any
 METHODS = ("civil", "bc", "explicit", "implicit")
 ENCODERS = ("small_cnn", "resnet18")
 PRESETS = ("fast", "paper")
+# The first-window weight where the data mark more than one object (TrainConfig).
+CHOICE_FIRST_WINDOW_WEIGHT = 10.0
 DEVICES = ("auto", "cpu", "cuda")
 LR_SCHEDULES = ("halving", "cosine")
 
@@ -268,7 +270,10 @@ class TrainConfig:
     play: int = -1  # and the first this many play episodes (-1: all)
     # Weight in L_policy (and in the validation objective) of each demonstration's first
     # window; the others weigh 1. At the first step the robot stands in its home pose in
-    # every demonstration, so only the images say where to go.
+    # every demonstration, so only the images say where to go. 0: by the data, settled
+    # when the training loads them (the trained config records the number):
+    # CHOICE_FIRST_WINDOW_WEIGHT where they mark more than one object (the first step is
+    # the choice between them), 1 where they mark one.
     first_window_weight: float = 1.0
     # With ModelConfig.marker_select: add to L_policy this times the cross-entropy of the
     # gate (at each window's last step) against the marker the demonstration reached.
@@ -292,7 +297,7 @@ class TrainConfig:
         if self.device not in DEVICES:
             raise ValueError(f"TrainConfig.device must be one of {DEVICES}, got {self.device!r}")
         _positive(self, "batch_windows", "chunk", "lr", "epochs", "feature_shifts")
-        _positive(self, "first_window_weight")
+        _at_least(self, 0, "first_window_weight")
         _at_least(self, 0, "phase2_epochs", "encoder_epochs", "shift_px", "lr_halving_epochs")
         _at_least(self, 0, "threads", "weight_decay", "select_target_weight")
         _at_least(self, 0, "phase1_play_frames", "demos")
@@ -318,6 +323,14 @@ class TrainConfig:
     @property
     def switches(self) -> MethodSwitches:
         return MethodSwitches.of(self.method)
+
+    def settled_first_window_weight(self, markers: int) -> TrainConfig:
+        """This config with ``first_window_weight`` 0 (by the data) settled for data that
+        mark ``markers`` objects; any other weight as it is."""
+        if self.first_window_weight:
+            return self
+        weight = CHOICE_FIRST_WINDOW_WEIGHT if markers > 1 else 1.0
+        return replace(self, first_window_weight=weight)
 
     @property
     def policy_epochs(self) -> int:
@@ -346,19 +359,24 @@ class TrainConfig:
 
 
 def _fast(method: str) -> TrainConfig:
-    """A small CNN at 96x96 (static) and 64x64 (ego), for a CPU: 100 phase-1 epochs end to
-    end and 20 of phase 2, the learning rate halved every 20. The methods that train
-    markers get the gate, taught the marker each demonstration reached; every method weighs
-    each demonstration's first window 10. Shorter schedules tried on pick (the policy on
-    cached features; 35 or 50 epochs on a cosine with the strided convolutions first, at
-    96x64 or 64x48) lost there and are not in the recipe (docs/decisions.md)."""
+    """A small CNN at 96x96 (static) and 64x64 (ego) for a CPU, its strided convolutions
+    first. Phase 1: 70 epochs on a cosine, the encoders end to end for the first 30, then
+    frozen and the policy trained 40 more on their cached features (8 shifts per frame);
+    phase 2: 10 epochs. The methods that train markers get the gate, taught the marker each
+    demonstration reached. The first windows weigh by the data: 10 where they mark more
+    than one object, 1 where they mark one (docs/decisions.md)."""
     markers = MethodSwitches.of(method).marker_loss
     return TrainConfig(
         method=method,
         preset="fast",
-        model=ModelConfig(marker_select=markers),
+        model=ModelConfig(marker_select=markers, cnn_strides=(2, 2, 1, 1)),
+        epochs=70,
+        encoder_epochs=30,
+        feature_shifts=8,
+        phase2_epochs=10,
+        lr_schedule="cosine",
         select_target_weight=1.0 if markers else 0.0,
-        first_window_weight=10.0,
+        first_window_weight=0.0,
     )
 
 

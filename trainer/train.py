@@ -259,6 +259,7 @@ def _train(
     meta = frames.meta
     if config.model.marker_dim != meta.marker_dim:
         config = replace(config, model=replace(config.model, marker_dim=meta.marker_dim))
+    config = config.settled_first_window_weight(config.model.markers)
     train_eps, val_eps = split_episodes(len(frames.episodes), config.val_fraction, config.seed)
     history = History()
     # a SHA-256 of the whole dataset, needed only where a training state is kept

@@ -42,7 +42,8 @@ def huge_actions(f: h5py.File) -> None:
 
 def empty_demonstration(f: h5py.File) -> None:
     g = f["data/demo_1"]
-    for key in [f"obs/{k}" for k in g["obs"]] + ["actions"]:
+    per_step = [k for k in ("actions", "rewards", "dones") if k in g]  # robomimic's too
+    for key in [f"obs/{k}" for k in g["obs"]] + per_step:
         _replace(f, f"data/demo_1/{key}", np.zeros((0, *g[key].shape[1:]), g[key].dtype))
     g.attrs["num_samples"] = 0
 

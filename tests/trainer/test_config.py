@@ -50,10 +50,11 @@ OLD_TRAIN = {
 def test_the_fast_preset_is_its_recipe() -> None:
     for method in ("civil", "explicit", "bc", "implicit"):
         cfg = preset("fast", method)
-        assert (cfg.epochs, cfg.encoder_epochs, cfg.phase2_epochs) == (100, 0, 20)
-        assert cfg.lr_schedule == "halving" and cfg.model.cnn_strides == (2, 1, 2, 1)
+        assert (cfg.epochs, cfg.encoder_epochs, cfg.phase2_epochs) == (70, 30, 10)
+        assert cfg.lr_schedule == "cosine" and cfg.model.cnn_strides == (2, 2, 1, 1)
         assert (cfg.model.static_size, cfg.model.ego_size, cfg.shift_px) == ((96, 96), (64, 64), 1)
-        assert cfg.policy_epochs == 0 and cfg.first_window_weight == 10.0
+        assert cfg.policy_epochs == 40 and cfg.feature_shifts == 8
+        assert cfg.first_window_weight == 0.0  # by the data: 10 where they mark two or more
         markers = method in ("civil", "explicit")
         assert cfg.model.marker_select == markers
         assert cfg.select_target_weight == (1.0 if markers else 0.0)
@@ -69,7 +70,7 @@ def test_with_settings_reads_each_kind_of_field_and_names_the_recipe_custom() ->
             "train.bf16=false",
             "train.batch_windows=16",
             "train.lr=3e-4",
-            "train.encoder_epochs=20",
+            "train.encoder_epochs=20",  # the preset has 30
             "model.static_size=(48, 48)",
             "model.cnn_channels=16,32",
             "model.cnn_strides=[2, 2]",
@@ -82,7 +83,11 @@ def test_with_settings_reads_each_kind_of_field_and_names_the_recipe_custom() ->
     assert cfg.model.cnn_channels == (16, 32) and cfg.model.cnn_strides == (2, 2)
     assert cfg.model.marker_select is True
     assert cfg.preset == "custom" and base.preset == "fast"  # the recipe is left as it was
-    assert (cfg.method, cfg.epochs, cfg.model.ego_size) == ("civil", 100, base.model.ego_size)
+    assert (cfg.method, cfg.epochs, cfg.model.ego_size) == (
+        "civil",
+        base.epochs,
+        base.model.ego_size,
+    )
     for text, value in (("1", True), ("On", True), ("no", False), ("FALSE", False)):
         assert with_settings(base, [f"train.precise_norm={text}"]).precise_norm is value
     # Nothing changed, nothing to rename: the recipe's own value, or no setting at all.
@@ -153,7 +158,8 @@ def _old_style(cfg: TrainConfig) -> dict:
 
 
 def test_an_old_config_with_the_kept_settings_loads() -> None:
-    cfg = preset("fast", "civil", marker_dim=12, encoder_epochs=0)
+    # saved before the cached-feature epochs: every epoch end to end, 4 shifts
+    cfg = preset("fast", "civil", marker_dim=12, encoder_epochs=0, feature_shifts=4)
     loaded = TrainConfig.from_dict(_old_style(cfg))
     assert loaded == replace(cfg, device="cpu")  # saved before the setting: trained on a CPU
     assert loaded.model.select_gain == ModelConfig().select_gain
@@ -271,10 +277,10 @@ def test_the_command_line_reaches_the_config_through_set() -> None:
     plain = recipe(_args("--method", "bc"))
     assert plain == preset("fast", "bc") and plain.preset == "fast"
     assert recipe(_args("--device", "cuda")).device == "cuda"
-    # --epochs scales the recipe's phase-2 epochs with it (and its encoder epochs, where
-    # it has some: the fast recipe trains every epoch end to end)
+    # --epochs scales the recipe's phase-2 epochs and its encoder epochs with it (the fast
+    # recipe's 70: 30 end to end, 10 of phase 2)
     scaled = recipe(_args("--epochs", "20"))
-    assert (scaled.epochs, scaled.encoder_epochs, scaled.phase2_epochs) == (20, 0, 4)
+    assert (scaled.epochs, scaled.encoder_epochs, scaled.phase2_epochs) == (20, 9, 3)
     assert recipe(_args("--epochs", "1")).phase2_epochs == 1
     for retired in (["--no-bf16"], ["--batch", "4"], ["--chunk", "2"], ["--pooled"]):
         with pytest.raises(SystemExit):

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-COMMON = ["--threads", "1", "--no-progress", "--set", "train.batch_windows=4"]
+# One cached shift per frame: phase 2 encodes its targets once per shift.
+COMMON = ["--threads", "1", "--no-progress", "--set", "train.feature_shifts=1"]
 
 
 def test_phase2_trains_on_more_play_than_phase1(tiny_pick_dataset: Path, tmp_path: Path) -> None:

@@ -171,7 +171,8 @@ def test_checkpoint_round_trip_and_refusals(tiny_pick_dataset: Path, tmp_path: P
     save_checkpoint(path, result.model, result.config, result.meta, result.history)
     ck = load_checkpoint(path)
     # bfloat16 only where the CPU has it natively; the checkpoint records what was used
-    assert ck.config == result.config == replace(cfg, bf16=native_bf16(), device="cpu")
+    settled = replace(cfg, bf16=native_bf16(), device="cpu").settled_first_window_weight(1)
+    assert ck.config == result.config == settled  # pick marks one object: weight 1
     assert ck.meta["method"] == "implicit" and len(ck.sha256) == 64
     static = torch.randint(0, 255, (2, 200, 200, 3), dtype=torch.uint8)
     ego = torch.randint(0, 255, (2, 84, 84, 3), dtype=torch.uint8)
@@ -230,6 +231,10 @@ def test_civil_train_cli_writes_checkpoint_and_curves(
             "train.chunk=2",
             "--set",
             "train.phase1_play_frames=5",
+            "--set",  # a pass over the frames before each validation: its own tests
+            "train.precise_norm=false",
+            "--threads",  # one per xdist worker
+            "1",
             "--no-progress",
         ],
         capture_output=True,
@@ -286,6 +291,8 @@ def test_ddp_with_two_gloo_processes(tiny_pick_dataset: Path, tmp_path: Path) ->
             "train.precise_norm=false",
             "--set",
             "train.phase1_play_frames=0",
+            "--set",  # one cached shift per frame: fewer encoder passes to cache
+            "train.feature_shifts=1",
             "--no-progress",
             "--threads",
             "1",
@@ -358,9 +365,26 @@ def test_training_logs_the_first_windows_loss_and_refuses_a_bad_weight(
 ) -> None:
     h = train(tiny_pick_dataset, replace(tiny("bc", epochs=2), first_window_weight=10.0)).history
     assert len(h["train_policy_first"]) == 2 and np.isfinite(h["train_policy_first"]).all()
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="first_window_weight must be a positive number"):
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="first_window_weight must be >= 0"):
             replace(tiny("bc"), first_window_weight=bad)
+
+
+def test_a_first_window_weight_of_0_is_settled_by_how_many_objects_the_data_mark(
+    tiny_pick_dataset: Path, tiny_light_dataset: Path
+) -> None:
+    """Pick marks one block: weight 1; light marks two lights, the first step chooses
+    between them: CHOICE_FIRST_WINDOW_WEIGHT. The trained config records the number, for
+    both methods alike; a weight given is kept."""
+    from civil.trainer.config import CHOICE_FIRST_WINDOW_WEIGHT
+
+    for method in ("civil", "bc"):
+        auto = replace(tiny(method, epochs=1, phase2=0), first_window_weight=0.0)
+        assert train(tiny_pick_dataset, auto).config.first_window_weight == 1.0
+        light = train(tiny_light_dataset, auto).config.first_window_weight
+        assert light == CHOICE_FIRST_WINDOW_WEIGHT
+    given = replace(tiny("bc", epochs=1), first_window_weight=3.0)
+    assert train(tiny_light_dataset, given).config.first_window_weight == 3.0
 
 
 def test_validation_weighs_the_first_windows_as_training_does(tiny_pick_dataset: Path) -> None:
@@ -429,7 +453,7 @@ def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path) -
             got.take(val_frames), target.take(val_frames), markers
         )
     assert float(sum(parts)) == pytest.approx(h["val_causal"][kept], rel=1e-5)
-    policy = validate(m, frames, result.val_episodes, got, cfg.first_window_weight)
+    policy = validate(m, frames, result.val_episodes, got, result.config.first_window_weight)
     assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
 
 
@@ -477,6 +501,13 @@ def test_a_task_with_two_marked_objects_trains_saves_and_exports(
         "1",
         "--set",
         "model.history=2",
+        # What the test is about needs no precise BatchNorm nor many cached shifts.
+        "--set",
+        "train.precise_norm=false",
+        "--set",
+        "train.feature_shifts=1",
+        "--threads",
+        "1",
     ]
     argv.append("--no-progress")
     r = subprocess.run(
@@ -605,7 +636,7 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     a, b = load_checkpoint(first), load_checkpoint(again)
     assert b.config.feature_shifts == 2 and b.config.phase2_epochs == 1
     assert b.config.batch_windows == 16 and a.config.batch_windows == 32
-    assert a.config.feature_shifts == 4 and a.config.precise_norm is False
+    assert a.config.feature_shifts == 8 and a.config.precise_norm is False
     assert b.config.precise_norm is False and b.config.preset == a.config.preset == "custom"
     assert (
         b.config.epochs == a.config.epochs and b.meta["train_episodes"] == a.meta["train_episodes"]
