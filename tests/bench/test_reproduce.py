@@ -231,7 +231,7 @@ def test_a_training_interrupted_before_is_said_to_go_on(reproduce, tmp_path: Pat
     )
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50) is None
     log = (steps.out / "reproduce.log").read_text()
-    assert "interrupted after epoch 31 of 100 of phase 1 (3100 s); goes on from there" in log
+    assert "interrupted after epoch 31 of 70 of phase 1 (3100 s); goes on from there" in log
     assert "would run civil-train" in log and "--resume" in log
     state.write_bytes(b"damaged")
     assert reproduce.one_run(steps, run, tmp_path / "data.hdf5", 50) is None
@@ -283,7 +283,7 @@ def test_a_folder_records_its_preset_and_refuses_another(reproduce, tmp_path: Pa
     assert recorded["preset"] == "fast" and recorded["commit"] == _head()
     assert list(recorded["configs"]) == ["civil"]
     assert recorded["configs"]["civil"] == json.loads(json.dumps(preset("fast", "civil").to_dict()))
-    assert recorded["configs"]["civil"]["first_window_weight"] == 10.0
+    assert recorded["configs"]["civil"]["encoder_epochs"] == 30
     assert recorded["success_tail"] == {"stack": 5}
     log = (out / "reproduce.log").read_text()
     assert "4 steps left for 1 runs: 1 collect, 1 train, 1 export, 1 eval (fast preset" in log
@@ -299,7 +299,7 @@ def test_a_folder_records_its_preset_and_refuses_another(reproduce, tmp_path: Pa
     assert json.loads(path.read_text())["commit"] == "0" * 40
 
     for section, field, old, says in (
-        ("train", "first_window_weight", 1.0, "train.first_window_weight: 1.0 then, 10.0 now"),
+        ("train", "first_window_weight", 10.0, "train.first_window_weight: 10.0 then, 0.0 now"),
         ("model", "marker_select", False, "model.marker_select: False then, True now"),
     ):
         changed = json.loads(json.dumps(recorded))
@@ -501,3 +501,43 @@ def test_a_run_archives_each_cell_as_it_finishes(
     assert (dest / "pick/demos40/seed0/civil/policy.onnx").is_file()
     assert not (dest / "pick/demos20/seed0/civil").exists()
     assert json.loads((dest / "recipe.json").read_text())["preset"] == "fast"
+
+
+def test_results_are_written_between_the_markers_and_the_rest_is_kept(
+    reproduce, tmp_path: Path, capsys
+) -> None:
+    """``--results`` replaces what stands between the two markers of a results file with the
+    report of ``--out`` (the tables, the targets, each cell, the figure) and keeps the rest;
+    a file without the markers is refused in one line and left as it was."""
+    out = tmp_path / "cells"
+    for seed, (civil, bc) in enumerate([(0.8, 0.2), (0.9, 0.4)]):
+        _result(out, "pick", 40, seed, "civil", civil)
+        _result(out, "pick", 40, seed, "bc", bc)
+    (out / "recipe.json").write_text(json.dumps({"preset": "fast", "commit": "abcdef0123"}))
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    results = docs / "RESULTS.md"
+    before = f"# Results\n\nkept above\n\n{reproduce.RESULTS_BEGIN}\nold table\n"
+    after = f"{reproduce.RESULTS_END}\n\nkept below\n"
+    results.write_text(before + after)
+    args = ["--report-only", "--out", str(out), "--results", str(results)]
+    assert reproduce.main(args) == 0
+    text = results.read_text()
+    assert text.startswith("# Results\n\nkept above\n\n") and text.endswith(after)
+    assert "old table" not in text
+    assert "recipe `fast` as of abcdef0" in text
+    assert "| pick | 40 | civil | 2 | 0.85 ± 0.07 |" in text
+    assert "| pick | 40 | CIVIL unseen >= 0.80 | 0.85 | 0.80 | yes | 2 |" in text
+    assert "| pick | 40 | 1 | bc | 20/50 | 10/10 | 16/40 |" in text
+    assert "](../cells/figure.png)" in text and (out / "figure.png").exists()
+    assert reproduce.main(args) == 0 and results.read_text() == text  # the same report again
+
+    plain = docs / "PLAIN.md"
+    plain.write_text("# no markers\n")
+    with pytest.raises(SystemExit):
+        reproduce.main(["--report-only", "--out", str(out), "--results", str(plain)])
+    assert "needs the lines" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert plain.read_text() == "# no markers\n"
+    with pytest.raises(SystemExit):
+        reproduce.main(["--out", str(out), "--results", str(results)])
+    assert "only with --report-only" in capsys.readouterr().err
