@@ -182,7 +182,7 @@ class Run:
     ) -> tuple[float, dict]:
         """Record an epoch, write the training state, report it, and return the best
         (score, state_dict) so far; an epoch that ``keeps`` not is never the best."""
-        first = 0 if phase == 1 else self.config.epochs
+        first = (0, self.config.epochs, self.config.epochs + self.config.phase2_epochs)[phase - 1]
         if keeps and not (math.isfinite(val.objective) and math.isfinite(val.action_mse)):
             raise TrainingError(
                 f"phase {phase} validation is {val.objective} (action MSE {val.action_mse}) "
@@ -204,7 +204,8 @@ class Run:
             best = (score, copy.deepcopy(model.state_dict()))
         self.save(phase, epoch, model, opt, sched, best)
         if self.progress:
-            total = self.config.epochs if phase == 1 else self.config.phase2_epochs
+            cfg = self.config
+            total = (cfg.epochs, cfg.phase2_epochs, cfg.causal_policy_epochs)[phase - 1]
             self.progress(f"phase {phase}", epoch, total, {**shown, "val": val.action_mse})
         return best
 
@@ -243,8 +244,6 @@ def _train(
     phase1_from: Checkpoint | None,
     state: Path | None,
 ) -> TrainResult:
-    from civil.trainer.phases import phase1, phase2  # noqa: PLC0415 (they import Run)
-
     t0 = time.perf_counter()
     rank, world = rank_and_world()
     if state is not None and world > 1:
@@ -285,12 +284,7 @@ def _train(
         frames.to(device.torch), train_eps, val_eps, config, device, rng, history, progress,
         t0, state, data_id, resumed,
     )  # fmt: skip
-    if resumed is not None and resumed.phase == 2:
-        model.load_state_dict(resumed.model)  # phase 1 was done
-    elif phase1_from is None:
-        phase1(model, run)
-    if config.switches.phase2 and config.phase2_epochs > 0:
-        phase2(model, run)
+    _phases(model, run, phase1_from is None)
     model = model.cpu().eval()
     out_meta = {
         "task": meta.task,
@@ -316,6 +310,24 @@ def _train(
     return TrainResult(
         model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
     )
+
+
+def _phases(model: CivilModel, run: Run, with_phase1: bool) -> None:
+    """The training's phases, from where a resumed state left them (phase 1 only where
+    ``with_phase1``: not when it came from a checkpoint)."""
+    from civil.trainer.phases import phase1, phase2, phase3  # noqa: PLC0415 (they import Run)
+
+    cfg, resumed = run.config, run.resumed
+    if resumed is not None and resumed.phase >= 2:
+        model.load_state_dict(resumed.model)  # phase 1 was done (and phase 2, in phase 3)
+    elif with_phase1:
+        phase1(model, run)
+    if not (cfg.switches.phase2 and cfg.phase2_epochs > 0):
+        return
+    if resumed is None or resumed.phase <= 2:
+        phase2(model, run)
+    if cfg.causal_policy_epochs > 0:
+        phase3(model, run)
 
 
 def _data_id(frames: Frames, train_eps: list[int], val_eps: list[int]) -> dict[str, Any]:

@@ -457,6 +457,40 @@ def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path) -
     assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
 
 
+def test_phase3_trains_the_policy_alone_on_the_causal_encoders_features(
+    tiny_pick_dataset: Path,
+) -> None:
+    """After phase 2, the policy's epochs on the causal encoders' features of the unmasked
+    images: f_psi and the causal encoders stay as phase 2 left them, the policy moves, the
+    kept epoch is phase 3's best and its validation is the policy's through the causal
+    encoders."""
+    from civil.trainer.history import History
+    from civil.trainer.validation import validate
+
+    cfg = replace(tiny("civil", epochs=1, phase2=1), val_fraction=0.34, bf16=False)
+    before = train(tiny_pick_dataset, cfg)
+    after = train(tiny_pick_dataset, replace(cfg, causal_policy_epochs=3))
+    h = {k: np.asarray(v) for k, v in after.history.items()}
+    assert list(h["phase"]) == [1, 2, 3, 3, 3]
+    assert list(h["epoch"]) == [0, 1, 2, 3, 4]
+    p3 = h["phase"] == 3
+    assert np.isfinite(h["train_policy"][p3]).all() and np.isnan(h["val_causal"][p3]).all()
+    a, b = before.model.state_dict(), after.model.state_dict()
+    frozen = [k for k in a if k.startswith(("encoders.", "causal."))]
+    assert frozen and all(torch.equal(a[k], b[k]) for k in frozen)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("policy."))
+    kept = History.from_dict(after.history).kept()
+    assert h["phase"][kept] == 3 and h["val_select"][kept] == min(h["val_select"][p3])
+    frames = load_frames(tiny_pick_dataset)
+    m = after.model
+    val_frames = episode_frames(frames.episodes, after.val_episodes)
+    got = encode(m.causal, frames, val_frames, False, CPU)
+    policy = validate(m, frames, after.val_episodes, got, after.config.first_window_weight)
+    assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
+    bc = train(tiny_pick_dataset, replace(tiny("bc", epochs=1), causal_policy_epochs=3))
+    assert bc.history["phase"] == [1]  # no causal encoders, no phase 3
+
+
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
     assert preset("fast", "civil").detach_explicit
     assert not preset("paper", "civil").detach_explicit
