@@ -700,6 +700,35 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
     assert not (tmp_path / "x.pt").exists()
 
 
+def test_phase2_from_with_no_phase2_epochs_keeps_both_phases_and_trains_phase3(
+    tiny_pick_dataset: Path, tmp_path: Path, capsys
+) -> None:
+    from civil.trainer.cli import main
+
+    first, again, bare = tmp_path / "first.pt", tmp_path / "again.pt", tmp_path / "bare.pt"
+    data = str(tiny_pick_dataset)
+    fresh = ["--no-progress", "--demos", "4", "--epochs", "1", "--set", "train.precise_norm=0"]
+    assert main([data, "--out", str(first), "--phase2-epochs", "1", *fresh]) == 0
+    phase3 = ["--phase2-epochs", "0", "--set", "train.causal_policy_epochs=2", "--no-progress"]
+    assert main([data, "--phase2-from", str(first), "--out", str(again), *phase3]) == 0
+    a, b = load_checkpoint(first), load_checkpoint(again)
+    assert a.history["phase"] == [1, 2] and b.history["phase"] == [1, 2, 3, 3]
+    assert b.history["epoch"] == [0, 1, 2, 3]
+    assert b.history["val_causal"][:2] == a.history["val_causal"]
+    sa, sb = a.model.state_dict(), b.model.state_dict()
+    kept = [k for k in sa if k.startswith(("encoders.", "causal."))]
+    assert kept and all(torch.equal(sa[k], sb[k]) for k in kept)
+    assert any(not torch.equal(sa[k], sb[k]) for k in sa if k.startswith("policy."))
+    # A checkpoint without phase 2 has no causal encoders to keep: one line.
+    assert main([data, "--out", str(bare), "--phase2-epochs", "0", *fresh]) == 0
+    capsys.readouterr()
+    out = tmp_path / "x.pt"
+    assert main([data, "--phase2-from", str(bare), "--out", str(out), *phase3]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no phase 2 to keep" in err, err
+    assert not out.exists()
+
+
 def test_phase2_from_refuses_a_model_of_other_episodes(tiny_pick_dataset: Path) -> None:
     from civil.trainer.train import TrainingError
 
