@@ -4,13 +4,10 @@ SIGINT or SIGTERM; on either the arm ramps to rest before the driver exits."""
 from __future__ import annotations
 
 import argparse
-import json
-import logging
-import signal
 import sys
-from pathlib import Path
 
-from civil.runtime.transport import DEFAULT_ENDPOINT, TransportError, ZenohSettings
+from civil.runtime.endpoint import add_driver_arguments, driver_logging, serve, zenoh_settings
+from civil.runtime.transport import TransportError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,26 +40,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", choices=("fr3", "panda"), help="default: from the robot's URDF")
     p.add_argument("--control-hz", type=float, default=200.0, help="state and target rate (Hz)")
     p.add_argument("--no-gripper", action="store_true", help="drive the arm only")
-    p.add_argument(
-        "--zenoh-endpoint", default=DEFAULT_ENDPOINT, help="where to listen (default %(default)s)"
-    )
-    p.add_argument(
-        "--zenoh-config", type=Path, help="a Zenoh JSON5 config file, used instead of the defaults"
-    )
-    p.add_argument("--duration", type=float, help="stop after this many seconds of wall time")
-    p.add_argument(
-        "--json", action="store_true", help="print run statistics as one JSON line at exit"
-    )
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_driver_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    driver_logging(args)
     # Imported here so that --help answers without franky.
     from civil.franka.driver import FrankaConfig, FrankaDriver, FrankaError  # noqa: PLC0415
 
@@ -70,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         config = FrankaConfig(
             fci_ip=args.fci_ip,
             robot=args.robot,
-            zenoh=ZenohSettings(endpoint=args.zenoh_endpoint, config_file=args.zenoh_config),
+            zenoh=zenoh_settings(args),
             control_hz=args.control_hz,
             max_speed=args.max_speed,
             reset_dynamics=args.reset_dynamics,
@@ -81,19 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FrankaError, TransportError, ValueError) as exc:
         print(f"civil-franka: {exc}", file=sys.stderr)
         return 2
-
-    def _stop(signum: int, _frame: object) -> None:
-        driver.stop()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    try:
-        stats = driver.run(args.duration)
-    finally:
-        driver.close()
-    if args.json:
-        print(json.dumps(stats.summary()), flush=True)
-    return 0
+    return serve(driver, args)
 
 
 if __name__ == "__main__":

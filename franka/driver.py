@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 
 import franky
 import numpy as np
-import zenoh
 
+from civil.runtime.endpoint import DriverEndpoint, Pacer, stats_summary
 from civil.runtime.limits import (
     MODELS,
     N_JOINTS,
@@ -51,16 +51,13 @@ from civil.runtime.limits import (
 )
 from civil.runtime.protocol import (
     DriverMode,
-    DriverStatus,
-    JointState,
-    JointVelocityCommand,
     Keys,
     ProtocolError,
     ResetReply,
     ResetRequest,
     parse_document,
 )
-from civil.runtime.transport import Latest, ZenohSettings, open_listening_session
+from civil.runtime.transport import ZenohSettings
 
 log = logging.getLogger(__name__)
 
@@ -133,28 +130,9 @@ class DriverStats:
     tick_lateness_s: list[float] = field(default_factory=list, repr=False)
 
     def summary(self) -> dict[str, float | int]:
-        """Counters, with medians and tails (p95, p99, max; ms) of command latency and tick
-        lateness.
-
-        Latency is receipt minus the command's send time (Unix time; one computer only).
-        """
-        out: dict[str, float | int] = {
-            k: v for k, v in self.__dict__.items() if not isinstance(v, list)
-        }
-        for name, values in (
-            ("command_latency_ms", self.command_latency_s),
-            ("tick_late_ms", self.tick_lateness_s),
-        ):
-            if values:
-                a = np.asarray(values) * 1e3
-                out[f"{name}_p50"] = float(np.percentile(a, 50))
-                out[f"{name}_p95"] = float(np.percentile(a, 95))
-                out[f"{name}_p99"] = float(np.percentile(a, 99))
-                out[f"{name}_max"] = float(a.max())
-        return out
-
-
-_MAX_SAMPLES = 1_000_000
+        """Counters and tails of command latency and tick lateness
+        (``civil.runtime.endpoint.stats_summary``)."""
+        return stats_summary(self)
 
 
 @dataclass
@@ -390,14 +368,7 @@ class FrankaDriver:
         self._tripped = False
         self._last_error = ""
         self._episode = 0
-        self._cmd: JointVelocityCommand | None = None
-        self._cmd_received = 0.0
-        self._last_cmd_seq = -1
-        self._arrived_seq = -1
-        self._taken = 0
         self._moving = False  # a velocity motion of ours may still be running
-        self._state_seq = 0
-        self._status_seq = 0
         self._q = np.asarray(self._robot.current_joint_positions, dtype=np.float64)
         self._dq = np.zeros(N_JOINTS)
         self._dq_d = np.zeros(N_JOINTS)
@@ -406,23 +377,14 @@ class FrankaDriver:
         self._serving = threading.Event()  # cleared once run() serves no more resets
         self._serving.set()
 
-        self._session = open_listening_session(config.zenoh)
-        self._state_pub = self._session.declare_publisher(
-            self.keys.state, congestion_control=zenoh.CongestionControl.DROP
+        self._endpoint = DriverEndpoint(
+            config.zenoh,
+            self.keys,
+            robot_info_from_limits(self.model, self.limits),
+            self.stats,
+            self._on_reset,
+            lambda: self._episode,
         )
-        self._status_pub = self._session.declare_publisher(self.keys.status)
-        self._commands = Latest(
-            self._session,
-            self.keys.command,
-            JointVelocityCommand.decode,
-            on_message=self._on_command,
-        )
-        self._reset_q = self._session.declare_queryable(self.keys.reset, self._on_reset)
-        info = robot_info_from_limits(self.model, self.limits).encode()
-        self._info_q = self._session.declare_queryable(
-            self.keys.info, lambda query: query.reply(query.key_expr, info)
-        )
-        self._alive = self._session.liveliness().declare_token(self.keys.alive)
         log.info(
             "driving %s at %s: velocity limits %s rad/s",
             self.model,
@@ -439,7 +401,7 @@ class FrankaDriver:
     def run(self, duration_s: float | None = None) -> DriverStats:
         """Follow commands until :meth:`stop` (or ``duration_s`` of wall time)."""
         start = time.perf_counter()
-        next_tick = start
+        pacer = Pacer(self._dt, self.stats)
         next_status = 0.0
         try:
             while not self._stop.is_set():
@@ -452,16 +414,7 @@ class FrankaDriver:
                 if now - start >= next_status:
                     self._publish_status()
                     next_status += 1.0 / self.config.status_hz
-                next_tick += self._dt
-                delay = next_tick - time.perf_counter()
-                if len(self.stats.tick_lateness_s) < _MAX_SAMPLES:
-                    self.stats.tick_lateness_s.append(max(0.0, -delay))
-                if delay > 0:
-                    time.sleep(delay)
-                elif delay < -self._dt:
-                    self.stats.overruns += 1
-                    if delay < -0.25:
-                        next_tick = time.perf_counter()
+                pacer.wait()
         finally:
             self.stats.wall_time_s = time.perf_counter() - start
             self._stop.set()
@@ -477,18 +430,7 @@ class FrankaDriver:
                 self._ramp_to_rest()
         if self._gripper is not None:
             self._gripper.close()
-        counter = self._commands.counter
-        self.stats.commands_received = counter.received
-        self.stats.commands_malformed = counter.dropped
-        for closer in (
-            self._alive.undeclare,
-            self._info_q.undeclare,
-            self._reset_q.undeclare,
-            self._commands.close,
-        ):
-            with contextlib.suppress(zenoh.ZError):
-                closer()
-        self._session.close()
+        self._endpoint.close()
 
     # ------------------------------------------------------------ control loop
 
@@ -515,31 +457,18 @@ class FrankaDriver:
         self._robot_time_s = state.time.to_msec() / 1e3
 
     def _follow(self) -> None:
-        now = time.monotonic()
-        cmd, received = self._commands.get()
-        if cmd is not None and received > self._cmd_received:
-            stale = self._cmd is None or now - self._cmd_received > self._cmd.effective_ttl
-            if cmd.seq > self._last_cmd_seq or stale:
-                self._cmd, self._cmd_received, self._last_cmd_seq = cmd, received, cmd.seq
-            arrived = self._commands.counter.received
-            self.stats.commands_superseded += max(0, arrived - self._taken - 1)
-            self._taken = arrived
-        left = self._cmd.effective_ttl - (now - self._cmd_received) if self._cmd else -1.0
-        if left > 0:
-            assert self._cmd is not None
+        cmd, left = self._endpoint.command(time.monotonic())
+        if cmd is not None and left > 0:
             if self._mode is not DriverMode.RUNNING:
                 self._tripped = False
                 self._set_mode(DriverMode.RUNNING)
             if self._gripper is not None:
-                self._gripper.set_closed(self._cmd.gripper > 0.5)
-            self._send(self._guard(self._cmd.dq, max(left, self._dt)), left)
+                self._gripper.set_closed(cmd.gripper > 0.5)
+            self._send(self._guard(cmd.dq, max(left, self._dt)), left)
             return
         if self._mode is DriverMode.RUNNING:
-            assert self._cmd is not None
-            log.info(
-                "command watchdog: no command for %.0f ms, stopping",
-                self._cmd.effective_ttl * 1e3,
-            )
+            assert cmd is not None
+            log.info("command watchdog: no command for %.0f ms, stopping", cmd.effective_ttl * 1e3)
             self._tripped = True
             self._set_mode(DriverMode.STOPPING)
             self._send(np.zeros(N_JOINTS), 0.0)
@@ -597,7 +526,7 @@ class FrankaDriver:
         self.stats.faults += 1
         log.error("FAULT: %s", self._last_error)
         self._set_mode(DriverMode.FAULT)
-        self._cmd = None
+        self._endpoint.forget_commands()
         with contextlib.suppress(Exception):
             self._robot.stop()
         self._moving = False
@@ -674,11 +603,7 @@ class FrankaDriver:
                 f"the reset motion ended {error:.3f} rad from its target "
                 f"(commanded {commanded:.4f} rad from it)"
             )
-        # Commands received before the reset belong to the last episode.
-        self._cmd = None
-        self._cmd_received = time.monotonic()
-        self._last_cmd_seq = -1
-        self._taken = self._commands.counter.received
+        self._endpoint.forget_commands()
         self._tripped = False
         self._episode += 1
         self.stats.resets += 1
@@ -711,53 +636,25 @@ class FrankaDriver:
     # ------------------------------------------------------------ publishing
 
     def _publish_state(self) -> None:
-        self._state_seq += 1
         width = self._gripper.width if self._gripper is not None else 0.0
-        msg = JointState(
-            seq=self._state_seq,
-            time=time.monotonic() - self._t0,
-            q=self._q,
-            dq=self._dq,
-            gripper_width=width,
-        )
-        self._state_pub.put(msg.encode())
-        self.stats.states_published += 1
+        self._endpoint.publish_state(time.monotonic() - self._t0, self._q, self._dq, width)
 
     def _publish_status(self) -> None:
-        self._status_seq += 1
-        msg = DriverStatus(
-            seq=self._status_seq,
-            time=time.monotonic() - self._t0,
-            mode=self._mode,
-            watchdog_tripped=self._tripped,
-            success=False,
-            episode=self._episode,
-            last_error=self._last_error,
+        self._endpoint.publish_status(
+            time.monotonic() - self._t0,
+            self._mode,
+            self._tripped,
+            self._episode,
+            self._last_error,
         )
-        self._status_pub.put(msg.encode())
 
     # ------------------------------------------------------------ Zenoh threads
 
-    def _on_command(self, cmd: JointVelocityCommand) -> None:
-        if self._arrived_seq >= 0 and cmd.seq > self._arrived_seq + 1:
-            self.stats.commands_missed += cmd.seq - self._arrived_seq - 1
-        self._arrived_seq = cmd.seq
-        if len(self.stats.command_latency_s) < _MAX_SAMPLES:
-            self.stats.command_latency_s.append(time.time() - cmd.time)
-
-    def _on_reset(self, query: zenoh.Query) -> None:
-        seq = 0
+    def _on_reset(self, request: ResetRequest) -> ResetReply:
         try:
-            raw = query.payload.to_bytes() if query.payload is not None else b""
-            request = ResetRequest.decode(raw)
-            seq = request.seq
             job = parse_reset(request.scene, self.limits, self._home, self.config.margin_rad)
         except ProtocolError as exc:  # every bad request gets its error reply
-            query.reply(
-                query.key_expr,
-                ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode(),
-            )
-            return
+            return ResetReply(seq=request.seq, ok=False, episode=self._episode, message=str(exc))
         self._resets.put(job)
         # The control loop bounds the reset itself (from its distance); this thread waits
         # for it as long as the loop runs.
@@ -765,5 +662,4 @@ class FrankaDriver:
             if not self._serving.is_set():
                 job.message = "the driver stopped before it served the reset"
                 break
-        reply = ResetReply(seq=seq, ok=job.ok, episode=job.episode, message=job.message)
-        query.reply(query.key_expr, reply.encode())
+        return ResetReply(seq=request.seq, ok=job.ok, episode=job.episode, message=job.message)

@@ -99,7 +99,7 @@ class _TruthRender:
 def with_truth(driver):
     """Make a ``SimDriver`` publish :class:`Truth` with each frame; returns it."""
     if driver._render is not None:
-        publisher = driver._session.declare_publisher(truth_key(driver.config.robot))
+        publisher = driver._endpoint.session.declare_publisher(truth_key(driver.config.robot))
         driver._render = _TruthRender(
             driver._render, publisher, driver.world.scene, lambda: driver._scene_version
         )

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
-import logging
-import signal
 import sys
 from pathlib import Path
 
-from civil.runtime.transport import DEFAULT_ENDPOINT, TransportError, ZenohSettings
+from civil.runtime.endpoint import add_driver_arguments, driver_logging, serve, zenoh_settings
+from civil.runtime.transport import TransportError
 from civil.sim_robot.scene import Scene, SceneError
 
 
@@ -27,26 +25,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-cameras", action="store_true", help="do not render or publish camera frames"
     )
-    p.add_argument(
-        "--zenoh-endpoint", default=DEFAULT_ENDPOINT, help="where to listen (default %(default)s)"
-    )
-    p.add_argument(
-        "--zenoh-config", type=Path, help="a Zenoh JSON5 config file, used instead of the defaults"
-    )
-    p.add_argument("--duration", type=float, help="stop after this many seconds of wall time")
-    p.add_argument(
-        "--json", action="store_true", help="print run statistics as one JSON line at exit"
-    )
-    p.add_argument("-v", "--verbose", action="store_true")
+    add_driver_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    driver_logging(args)
     # Imported here so that --help answers without loading PyBullet.
     from civil.sim_robot.driver import DriverConfig, SimDriver  # noqa: PLC0415
 
@@ -54,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
         scene = Scene.from_json(args.scene.read_text()) if args.scene else None
         config = DriverConfig(
             robot=args.robot,
-            zenoh=ZenohSettings(endpoint=args.zenoh_endpoint, config_file=args.zenoh_config),
+            zenoh=zenoh_settings(args),
             camera_hz=args.camera_hz,
             state_hz=args.state_hz,
             cameras=not args.no_cameras,
@@ -64,19 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, SceneError, TransportError, ValueError) as exc:
         print(f"civil-sim: {exc}", file=sys.stderr)
         return 2
-
-    def _stop(signum: int, _frame: object) -> None:
-        driver.stop()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
-    try:
-        stats = driver.run(args.duration)
-    finally:
-        driver.close()
-    if args.json:
-        print(json.dumps(stats.summary()), flush=True)
-    return 0
+    return serve(driver, args)
 
 
 if __name__ == "__main__":

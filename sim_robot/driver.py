@@ -11,7 +11,6 @@ Threads and processes, and who owns what:
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import queue
@@ -23,15 +22,13 @@ import numpy as np
 import pybullet as pb
 import zenoh
 
+from civil.runtime.endpoint import DriverEndpoint, Pacer, stats_summary
 from civil.runtime.limits import FRANKA, N_JOINTS, JointLimits, robot_info_from_limits
 from civil.runtime.protocol import (
     MAX_SCENE_STATE_OBJECTS,
     CameraFrame,
     DriverMode,
-    DriverStatus,
     Encoding,
-    JointState,
-    JointVelocityCommand,
     Keys,
     ObjectPose,
     ProtocolError,
@@ -42,7 +39,7 @@ from civil.runtime.protocol import (
     parse_document,
 )
 from civil.runtime.smoothing import VelocityTracker
-from civil.runtime.transport import Latest, ZenohSettings, open_listening_session
+from civil.runtime.transport import ZenohSettings
 from civil.sim_robot.renderer import CAMERAS, RenderProcess
 from civil.sim_robot.scene import Scene, SceneError, default_scene
 from civil.sim_robot.tasks import (
@@ -63,7 +60,6 @@ log = logging.getLogger(__name__)
 
 _CAMERA_JOIN_S = 0.1  # s: two frames render in about 50 ms
 REST_VELOCITY = 1e-3  # rad/s: below this on every joint the arm counts as at rest
-_MAX_SAMPLES = 1_000_000  # latency samples kept for the statistics
 
 
 @dataclass(frozen=True)
@@ -104,11 +100,8 @@ class DriverStats:
     frames_published: int = 0
     commands_received: int = 0
     commands_malformed: int = 0  # dropped as not decodable
-    # Commands that never arrived, counted from the seq jumps between consecutive arrivals
-    # of one sender (a seq that goes back is a restarted sender: counting starts again).
-    commands_missed: int = 0
-    # Commands that arrived and were never acted on: a newer one came before the physics
-    # tick read it (the runtime commands at 250 Hz, physics ticks at physics_hz).
+    commands_missed: int = 0  # civil.runtime.endpoint.EndpointStats says what these count
+    # (the runtime commands at 250 Hz, physics ticks at physics_hz)
     commands_superseded: int = 0
     resets: int = 0
     tick_lateness_s: list[float] = field(default_factory=list, repr=False)
@@ -119,25 +112,9 @@ class DriverStats:
         return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
 
     def summary(self) -> dict[str, float | int]:
-        """Counters plus medians and tails (ms) of tick lateness and command latency.
-
-        Command latency is the driver's receipt time minus the command's send time, both
-        Unix time: meaningful only when sender and driver share a clock (one computer).
-        """
-        out: dict[str, float | int] = {
-            k: v for k, v in self.__dict__.items() if not isinstance(v, list)
-        }
-        out["real_time_factor"] = self.real_time_factor
-        for name, values in (
-            ("tick_late_ms", self.tick_lateness_s),
-            ("command_latency_ms", self.command_latency_s),
-        ):
-            if values:
-                a = np.asarray(values) * 1e3
-                out[f"{name}_p50"] = float(np.percentile(a, 50))
-                out[f"{name}_p99"] = float(np.percentile(a, 99))
-                out[f"{name}_max"] = float(a.max())
-        return out
+        """Counters, the real-time factor, and tails of tick lateness and command latency
+        (``civil.runtime.endpoint.stats_summary``)."""
+        return {**stats_summary(self), "real_time_factor": self.real_time_factor}
 
 
 @dataclass
@@ -186,43 +163,28 @@ class SimDriver:
         self._episode = 0
         self._scene_version = 0
         self._gripper_closed = False
-        self._last_cmd_seq = -1
-        self._cmd: JointVelocityCommand | None = None
-        self._cmd_received = 0.0
-        self._arrived_seq = -1  # the seq of the newest command that arrived (Zenoh's thread)
-        self._taken = 0  # commands received when the physics tick last took one
-        self._state_seq = 0
-        self._status_seq = 0
         self._scene_seq = 0
         self._scene_bodies: list[tuple[str, int]] = []  # what SCENE_STATE carries
         self._scene_bodies_version = -1
 
-        self._session = open_listening_session(config.zenoh)
-        self._state_pub = self._session.declare_publisher(
-            self.keys.state, congestion_control=zenoh.CongestionControl.DROP
+        self._endpoint = DriverEndpoint(
+            config.zenoh,
+            self.keys,
+            robot_info_from_limits("panda", config.limits),
+            self.stats,
+            self._on_reset,
+            lambda: self._episode,
         )
-        self._status_pub = self._session.declare_publisher(self.keys.status)
-        self._scene_pub = self._session.declare_publisher(
+        session = self._endpoint.session
+        self._scene_pub = session.declare_publisher(
             self.keys.scene, congestion_control=zenoh.CongestionControl.DROP
         )
         self._frame_pubs = {
-            cam.name: self._session.declare_publisher(
+            cam.name: session.declare_publisher(
                 self.keys.camera(cam.name), congestion_control=zenoh.CongestionControl.DROP
             )
             for cam in CAMERAS
         }
-        self._commands = Latest(
-            self._session,
-            self.keys.command,
-            JointVelocityCommand.decode,
-            on_message=self._on_command,
-        )
-        self._reset_q = self._session.declare_queryable(self.keys.reset, self._on_reset)
-        info = robot_info_from_limits("panda", config.limits).encode()
-        self._info_q = self._session.declare_queryable(
-            self.keys.info, lambda query: query.reply(query.key_expr, info)
-        )
-        self._alive = self._session.liveliness().declare_token(self.keys.alive)
         self._render: RenderProcess | None = None
         self._camera_thread: threading.Thread | None = None
         if config.cameras:
@@ -242,7 +204,7 @@ class SimDriver:
         if self._camera_thread is not None:
             self._camera_thread.start()
         start = time.perf_counter()
-        next_tick = start
+        pacer = Pacer(self._dt, self.stats)
         next_state = next_status = next_scene = 0.0
         try:
             while not self._stop.is_set():
@@ -261,16 +223,7 @@ class SimDriver:
                 if sim_t >= next_scene:
                     self._publish_scene()
                     next_scene += 1.0 / self.config.scene_hz
-                next_tick += self._dt
-                delay = next_tick - time.perf_counter()
-                if len(self.stats.tick_lateness_s) < _MAX_SAMPLES:
-                    self.stats.tick_lateness_s.append(max(0.0, -delay))
-                if delay > 0:
-                    time.sleep(delay)
-                elif delay < -self._dt:
-                    self.stats.overruns += 1
-                    if delay < -0.25:  # far behind (debugger, suspended): do not catch up
-                        next_tick = time.perf_counter()
+                pacer.wait()
         finally:
             self.stats.wall_time_s = time.perf_counter() - start
             self._stop.set()
@@ -288,18 +241,7 @@ class SimDriver:
                 self._camera_thread.join(timeout=_CAMERA_JOIN_S)
         if self._render is not None:
             self._render.close()
-        counter = self._commands.counter
-        self.stats.commands_received = counter.received
-        self.stats.commands_malformed = counter.dropped
-        for closer in (
-            self._alive.undeclare,
-            self._info_q.undeclare,
-            self._reset_q.undeclare,
-            self._commands.close,
-        ):
-            with contextlib.suppress(zenoh.ZError):
-                closer()
-        self._session.close()
+        self._endpoint.close()
         pb.disconnect(self._client)
 
     # ------------------------------------------------------------ physics thread
@@ -317,27 +259,13 @@ class SimDriver:
 
     def _command_target(self) -> np.ndarray:
         """The joint-velocity target for this tick: the fresh command's, or zero."""
-        cmd, received = self._commands.get()
-        if cmd is not None and received > self._cmd_received:
-            # Out-of-order commands are ignored, unless the stream had gone stale (a restart).
-            stale = (
-                self._cmd is None or time.monotonic() - self._cmd_received > self._cmd.effective_ttl
-            )
-            if cmd.seq > self._last_cmd_seq or stale:
-                self._cmd, self._cmd_received, self._last_cmd_seq = cmd, received, cmd.seq
-            arrived = self._commands.counter.received
-            self.stats.commands_superseded += max(0, arrived - self._taken - 1)
-            self._taken = arrived
-        if self._cmd is None:
+        cmd, left = self._endpoint.command(time.monotonic())
+        if cmd is None:
             return np.zeros(N_JOINTS)
-        # The ttl is clamped to the protocol's maximum: one command with a huge ttl and then
-        # silence must not keep the arm moving.
-        fresh = time.monotonic() - self._cmd_received <= self._cmd.effective_ttl
-        if not fresh:
+        if left < 0:
             if self._mode is DriverMode.RUNNING:
                 log.info(
-                    "command watchdog: no command for %.0f ms, stopping",
-                    self._cmd.effective_ttl * 1e3,
+                    "command watchdog: no command for %.0f ms, stopping", cmd.effective_ttl * 1e3
                 )
                 self._tripped = True
                 self._set_mode(DriverMode.STOPPING)
@@ -345,8 +273,8 @@ class SimDriver:
         if self._mode is not DriverMode.RUNNING:
             self._tripped = False
             self._set_mode(DriverMode.RUNNING)
-        self._gripper_closed = self._cmd.gripper > 0.5
-        return np.clip(self._cmd.dq, -self.config.limits.dq_max, self.config.limits.dq_max)
+        self._gripper_closed = cmd.gripper > 0.5
+        return np.clip(cmd.dq, -self.config.limits.dq_max, self.config.limits.dq_max)
 
     def _set_mode(self, mode: DriverMode) -> None:
         if mode is not self._mode:
@@ -379,12 +307,7 @@ class SimDriver:
         gripper_closed = req.scenario is not None and bool(req.scenario.in_gripper)
         self.world.command(np.zeros(N_JOINTS), gripper_closed=gripper_closed)
         self._tracker.reset(np.zeros(N_JOINTS))
-        # Commands received before the reset belong to the last episode: one still
-        # waiting would set the gripper the reset just set.
-        self._cmd = None
-        self._cmd_received = time.monotonic()
-        self._last_cmd_seq = -1
-        self._taken = self._commands.counter.received
+        self._endpoint.forget_commands()
         self._gripper_closed = gripper_closed
         self._tripped = False
         self._episode += 1
@@ -397,12 +320,7 @@ class SimDriver:
 
     def _publish_state(self) -> None:
         q, dq, width = self.world.joint_state()
-        self._state_seq += 1
-        msg = JointState(
-            seq=self._state_seq, time=self.stats.sim_time_s, q=q, dq=dq, gripper_width=width
-        )
-        self._state_pub.put(msg.encode())
-        self.stats.states_published += 1
+        self._endpoint.publish_state(self.stats.sim_time_s, q, dq, width)
 
     def _publish_scene(self) -> None:
         """The scene's object poses, in the base frame (the base stands at the world's
@@ -434,43 +352,26 @@ class SimDriver:
 
     def _publish_status(self) -> None:
         success = self._detector.update(self.world) if self._detector is not None else False
-        self._status_seq += 1
-        msg = DriverStatus(
-            seq=self._status_seq,
-            time=self.stats.sim_time_s,
-            mode=self._mode,
-            watchdog_tripped=self._tripped,
+        self._endpoint.publish_status(
+            self.stats.sim_time_s,
+            self._mode,
+            self._tripped,
+            self._episode,
+            self._last_error,
             success=success,
-            episode=self._episode,
-            last_error=self._last_error,
         )
-        self._status_pub.put(msg.encode())
 
     # ------------------------------------------------------------ Zenoh threads
 
-    def _on_command(self, cmd: JointVelocityCommand) -> None:
-        if self._arrived_seq >= 0 and cmd.seq > self._arrived_seq + 1:
-            self.stats.commands_missed += cmd.seq - self._arrived_seq - 1
-        self._arrived_seq = cmd.seq
-        if len(self.stats.command_latency_s) < _MAX_SAMPLES:
-            self.stats.command_latency_s.append(time.time() - cmd.time)
-
-    def _on_reset(self, query: zenoh.Query) -> None:
-        seq = 0
+    def _on_reset(self, request: ResetRequest) -> ResetReply:
+        seq = request.seq
         try:
-            raw = query.payload.to_bytes() if query.payload is not None else b""
-            request = ResetRequest.decode(raw)
-            seq = request.seq
             scene, scenario = parse_reset(request.scene)
         except Exception as exc:  # every bad request gets its error reply
             if not isinstance(exc, ProtocolError | SceneError | ScenarioError):
                 log.warning("reset request refused: %s: %s", type(exc).__name__, exc)
                 exc = SceneError(f"bad reset document ({type(exc).__name__}: {exc})")
-            query.reply(
-                query.key_expr,
-                ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc)).encode(),
-            )
-            return
+            return ResetReply(seq=seq, ok=False, episode=self._episode, message=str(exc))
         job = _Reset(scene, scenario)
         self._requests.put(job)
         if not job.done.wait(timeout=5.0):
@@ -481,7 +382,7 @@ class SimDriver:
             # A scenario's reply carries it, so the caller learns what was drawn (seen region, seed).
             message = scenario.to_json() if scenario is not None else f"loaded {scene.name!r}"
             reply = ResetReply(seq=seq, ok=True, episode=job.episode, message=message)
-        query.reply(query.key_expr, reply.encode())
+        return reply
 
     # ------------------------------------------------------------ camera thread
 
