@@ -26,6 +26,7 @@ from civil.runtime.loop import LoopConfig, PolicyLoop, SafetyStop
 from civil.runtime.model_dir import ModelDirError
 from civil.runtime.policy import PolicyRunner
 from civil.runtime.protocol import (
+    DriverMode,
     DriverStatus,
     JointState,
     Keys,
@@ -56,6 +57,7 @@ SHIPPED_MODEL = Path(__file__).parent / "models" / "pick"
 # (civil-franka from the distance to travel, franka/driver.py reset_time_bound_s); this
 # only catches a driver that never answers.
 RESET_REPLY_S = 60.0
+STATUS_WAIT_S = 2.0  # --recover: how long to wait for the driver's first DRIVER_STATUS
 
 
 class RunError(RuntimeError):
@@ -82,6 +84,9 @@ class RunSettings:
     model: Path = SHIPPED_MODEL
     robot: str = "sim"  # "sim": start a civil-sim driver; anything else: attach to that robot name
     attach: bool = False
+    # A driver in FAULT when the run starts is asked to recover (a reset {"recover": true})
+    # before the first episode; without it such a driver refuses the first reset.
+    recover: bool = False
     franka: FrankaSettings | None = None  # start civil-franka for ``robot`` (not with attach)
     task: str | None = None  # default: the model's task
     episodes: int = 1
@@ -166,6 +171,7 @@ class Summary:
     telemetry_delivered: bool = True  # False: the viewer never took the end of the recording
     stopped_by: str | None = None
     stop_detail: str = ""
+    recovered_from: str | None = None  # --recover: the FAULT's error the driver left
     task: str = ""  # the task the scenarios were drawn from (--task, else the model's)
     # The encoders' precision as the export recorded it, and for int8 the calibration data.
     model_precision: str = ""
@@ -206,6 +212,7 @@ class Summary:
             "telemetry_dropped": self.telemetry_dropped,
             "scene_poses_dropped": self.scene_poses_dropped,
             "stopped_by": self.stopped_by,
+            "recovered_from": self.recovered_from,
             "retried": len(self.retried),
             "retried_by": sorted({r["reason"] for r in self.retried}),
             "model_precision": self.model_precision,
@@ -316,7 +323,13 @@ def scenario_requests(settings: RunSettings, task: str) -> Iterator[str]:
         )
 
 
-def _reset(session: zenoh.Session, keys: Keys, doc: str, seq: int) -> ResetReply:
+def _reset(
+    session: zenoh.Session,
+    keys: Keys,
+    doc: str,
+    seq: int,
+    refused: str = "the driver refused the scenario",
+) -> ResetReply:
     replies = list(
         session.get(
             keys.reset, payload=ResetRequest(seq=seq, scene=doc).encode(), timeout=RESET_REPLY_S
@@ -329,7 +342,7 @@ def _reset(session: zenoh.Session, keys: Keys, doc: str, seq: int) -> ResetReply
     except ProtocolError as exc:
         raise RunError(f"malformed reset reply: {exc}") from None
     if not reply.ok:
-        raise RunError(f"the driver refused the scenario: {reply.message}")
+        raise RunError(f"{refused}: {reply.message}")
     return reply
 
 
@@ -369,7 +382,12 @@ def scenario_of(reply: ResetReply) -> dict[str, Any]:
 
 
 def reset_robot(
-    session: zenoh.Session, keys: Keys, controller: ArmController, doc: str, seq: int
+    session: zenoh.Session,
+    keys: Keys,
+    controller: ArmController,
+    doc: str,
+    seq: int,
+    refused: str = "the driver refused the scenario",
 ) -> tuple[ResetReply, dict[str, Any]]:
     """Reset the robot to a scenario with the controller silent, and leave the controller
     holding the gripper as the reset set it. Returns the reply and the scenario drawn
@@ -380,10 +398,36 @@ def reset_robot(
     on an object the scenario puts in it (stack's red block), or close it on nothing.
     """
     with controller.silent():
-        reply = _reset(session, keys, doc, seq)
+        reply = _reset(session, keys, doc, seq, refused)
         meta = scenario_of(reply)
         controller.reset(gripper_closed=bool(meta.get("in_gripper")))
     return reply, meta
+
+
+RECOVER_DOC = json.dumps({"recover": True})  # docs/protocol.md, the reset queryable
+
+
+def recover_driver(
+    session: zenoh.Session,
+    keys: Keys,
+    controller: ArmController,
+    status: Latest[DriverStatus],
+) -> str | None:
+    """If the driver reports FAULT, ask it to recover (one reset ``{"recover": true}``,
+    the controller silent); the error it recovered from, or None where it was in no
+    fault. A refusal is a RunError."""
+    st = status.wait(STATUS_WAIT_S)
+    if st is None or st.mode is not DriverMode.FAULT:
+        log.info("--recover: the driver is not in FAULT; nothing to recover")
+        return None
+    log.warning("the driver is in FAULT (%s): asking it to recover (--recover)", st.last_error)
+    reset_robot(session, keys, controller, RECOVER_DOC, 1, "the driver did not recover")
+    return st.last_error
+
+
+def _in_fault(status: Latest[DriverStatus]) -> bool:
+    st, _ = status.get()
+    return st is not None and st.mode is DriverMode.FAULT
 
 
 def run(
@@ -480,10 +524,26 @@ def run(
         scene_poses = telemetry.follow_scene(session, keys, loop.t0)
         try:
             i, resets = 0, 0
+            if settings.recover:
+                summary.recovered_from = recover_driver(session, keys, controller, status)
+                if summary.recovered_from is not None:
+                    resets += 1
+                    telemetry.put(
+                        Event(
+                            time.monotonic() - loop.t0,
+                            f"driver recovered from FAULT: {summary.recovered_from}",
+                            level="WARN",
+                        )
+                    )
             while i < len(requests):
                 controller.stop_motion()
                 resets += 1
-                reply, meta = reset_robot(session, keys, controller, requests[i], seq=resets)
+                try:
+                    reply, meta = reset_robot(session, keys, controller, requests[i], seq=resets)
+                except RunError as exc:
+                    if _in_fault(status) and not settings.recover:
+                        raise RunError(f"{exc} (civil-run --recover asks it to)") from None
+                    raise
                 telemetry.put(EpisodeReset.of(time.monotonic() - loop.t0, reply.episode, meta))
                 try:
                     time.sleep(0.05)

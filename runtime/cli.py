@@ -88,6 +88,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         help="'sim' starts a simulated Franka; another name attaches to that robot",
     )
     p.add_argument("--attach", action="store_true", help="use a driver that is already running")
+    p.add_argument(
+        "--recover",
+        action="store_true",
+        help="a driver that reports FAULT when the run starts is asked to recover first (a "
+        'reset {"recover": true}: libfranka\'s error recovery; docs/real-robot.md)',
+    )
     add_franka_arguments(
         p, "start civil-franka for the Franka at HOST (its FCI address), named by --robot"
     )
@@ -118,6 +124,7 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
         model=args.model,
         robot=args.robot,
         attach=args.attach,
+        recover=args.recover,
         franka=None
         if args.fci_ip is None
         else FrankaSettings(args.fci_ip, args.max_speed, args.realtime),

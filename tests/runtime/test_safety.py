@@ -99,6 +99,68 @@ def test_a_driver_fault_or_unasked_stop_ends_the_run(mode: DriverMode, reason: s
         d.close()
 
 
+class _FaultingDriver:
+    """A MiniDriver in FAULT that, as civil-franka does, refuses every reset but
+    ``{"recover": true}``, which leaves FAULT; it records the reset documents."""
+
+    REFUSAL = 'driver in FAULT (cartesian reflex); a reset with {"recover": true} recovers'
+
+    def __init__(self, robot: str, faulted: bool = True, scenarios: bool = True) -> None:
+        self.requests: list[str] = []
+        self.scenarios = scenarios
+        self.d = MiniDriver(robot, reply=self._reply)
+        if faulted:
+            self.d.set_mode(DriverMode.FAULT, "cartesian reflex")
+
+    def _reply(self, request: ResetRequest, episode: int) -> ResetReply:
+        self.requests.append(request.scene)
+        if self.d.mode is DriverMode.FAULT:
+            if json.loads(request.scene or "{}").get("recover") is True:
+                self.d.set_mode(DriverMode.IDLE)
+                return ResetReply(seq=request.seq, ok=True, episode=episode, message="recovered")
+            return ResetReply(seq=request.seq, ok=False, episode=episode, message=self.REFUSAL)
+        if not self.scenarios:
+            return ResetReply(seq=request.seq, ok=False, episode=episode, message="no scenes")
+        return ResetReply(seq=request.seq, ok=True, episode=episode, message="loaded")
+
+
+def test_recover_asks_a_driver_in_fault_to_recover_and_then_runs() -> None:
+    f = _FaultingDriver("recover")
+    try:
+        proc = civil_run_attached(f.d, "--episodes", "1", "--recover", "-v")
+        stop = when_commanding(f.d, 50, lambda: proc.send_signal(signal.SIGINT))
+        out, err = proc.communicate(timeout=120)
+        stop.join()
+        assert proc.returncode == 1, err[-2000:]  # ended by the signal, once commanding
+        assert f.requests[0] == '{"recover": true}' and '"sample"' in f.requests[1]
+        s = last_json(out)
+        assert s["recovered_from"] == "cartesian reflex" and s["stopped_by"] == "signal", s
+        assert "FAULT (cartesian reflex): asking it to recover" in err
+    finally:
+        f.d.close()
+
+
+@pytest.mark.parametrize("recover", [False, True])
+def test_a_refused_first_reset_is_one_line_and_recover_asks_only_a_driver_in_fault(
+    recover: bool,
+) -> None:
+    """Without --recover a driver in FAULT refuses the scenario: one line that names the
+    option. With it, a driver in no fault gets no recovery request."""
+    f = _FaultingDriver(f"norecover{int(recover)}", faulted=not recover, scenarios=False)
+    try:
+        proc = civil_run_attached(f.d, "--episodes", "1", *(["--recover"] if recover else []))
+        _out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2, err[-2000:]
+        assert err.count("\n") == 1, err
+        if recover:
+            assert "the driver refused the scenario: no scenes" in err
+        else:
+            assert f.REFUSAL in err and "civil-run --recover asks it to" in err
+        assert len(f.requests) == 1 and '"sample"' in f.requests[0]
+    finally:
+        f.d.close()
+
+
 @pytest.mark.parametrize(
     ("message", "said"),
     [
