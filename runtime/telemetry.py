@@ -460,7 +460,9 @@ class Telemetry:
     def _log_static(self, static_K: np.ndarray | None, static_pose: np.ndarray | None) -> None:
         rr = self._rr
         rec = self._rec
-        self._joints: dict[str, Any] = {}
+        self._tree: Any = None  # the Franka's URDF tree, where it could be logged
+        self._joint_names: list[str] = []  # its joints that the ticks move
+        self._sequences: dict[str, int] = {}  # the sequence timelines' current values
         self._scene_paths: list[str] = []  # entities the last EpisodeReset logged
         self._scene_episode = -1  # the last EpisodeReset's episode
         self._scene_frames: dict[str, tuple[str, str]] = {}  # object -> (entity, frame)
@@ -473,9 +475,9 @@ class Telemetry:
             try:
                 tree = load_urdf_tree(rr, urdf, "world/robot")
                 tree.log_to_recording(rec)  # meshes as static assets, once
-                self._joints = {
-                    j.name: j for j in tree.joints() if j.name in FRANKA_JOINTS + FINGER_JOINTS
-                }
+                present = {j.name for j in tree.joints()}
+                self._joint_names = [n for n in FRANKA_JOINTS + FINGER_JOINTS if n in present]
+                self._tree = tree
             except Exception as exc:
                 log.warning("Rerun: the Franka model could not be logged (%s)", exc)
         if static_K is not None and static_pose is not None:
@@ -509,15 +511,13 @@ class Telemetry:
                 rr.CoordinateFrame(STATIC_CAMERA_FRAME),
                 static=True,
             )
-        for i in range(7):
-            rec.log(
-                f"robot/dq/target/j{i + 1}", rr.SeriesLines(names=f"target j{i + 1}"), static=True
-            )
-            rec.log(
-                f"robot/dq/smoothed/j{i + 1}",
-                rr.SeriesLines(names=f"smoothed j{i + 1}"),
-                static=True,
-            )
+        # Each plot's seven joints are one entity, one series per joint, so that a tick
+        # logs each with one call.
+        joints = [f"j{i + 1}" for i in range(7)]
+        rec.log("robot/q", rr.SeriesLines(names=joints), static=True)
+        for kind in ("target", "smoothed"):
+            names = [f"{kind} {j}" for j in joints]
+            rec.log(f"robot/dq/{kind}", rr.SeriesLines(names=names), static=True)
 
     def _log_hand_camera(self, K: np.ndarray) -> None:
         rr, rec = self._rr, self._rec
@@ -581,9 +581,9 @@ class Telemetry:
     def _log_tick(self, t: Tick) -> None:
         rr, rec = self._rr, self._rec
         rec.set_time(TIMELINE, duration=t.time)
-        rec.set_time(TICK, sequence=t.tick)
+        self._set_sequence(TICK, t.tick)
         if t.episode_tick >= 0:
-            rec.set_time(EPISODE_TICK, sequence=t.episode_tick)
+            self._set_sequence(EPISODE_TICK, t.episode_tick)
         if t.static_image is not None:
             rec.log("world/static_camera/image", self._image(t.static_image))
         if t.ego_image is not None:
@@ -598,26 +598,48 @@ class Telemetry:
                     labels=["predicted"] * len(t.markers_cam),
                 ),
             )
-        for i in range(7):
-            rec.log(f"robot/q/j{i + 1}", rr.Scalars(float(t.q[i])))
-            rec.log(f"robot/dq/target/j{i + 1}", rr.Scalars(float(t.target[i])))
-            rec.log(f"robot/dq/smoothed/j{i + 1}", rr.Scalars(float(t.commanded[i])))
+        rec.log("robot/q", rr.Scalars(np.asarray(t.q[:7], np.float64)))
+        rec.log("robot/dq/target", rr.Scalars(np.asarray(t.target[:7], np.float64)))
+        rec.log("robot/dq/smoothed", rr.Scalars(np.asarray(t.commanded[:7], np.float64)))
         rec.log("robot/gripper/width_m", rr.Scalars(float(t.gripper_width)))
         rec.log("robot/gripper/command", rr.Scalars(float(t.gripper_command)))
         for stage, ms in t.latency_ms.items():
             rec.log(f"latency/{stage}", rr.Scalars(float(ms)))
         rec.log("latency/deadline_miss", rr.Scalars(1.0 if t.deadline_missed else 0.0))
-        for i, name in enumerate(FRANKA_JOINTS):
-            joint = self._joints.get(name)
-            if joint is not None:
-                rec.log("world/robot/transforms", joint.compute_transform(float(t.q[i])))
-        for name in FINGER_JOINTS:
-            joint = self._joints.get(name)
-            if joint is not None:
-                rec.log(
-                    "world/robot/transforms",
-                    joint.compute_transform(finger_position(t.gripper_width)),
-                )
+        self._log_joints(t)
+
+    def _set_sequence(self, timeline: str, value: int) -> None:
+        """Set a sequence timeline for what follows, and remember it for send_columns."""
+        self._rec.set_time(timeline, sequence=value)
+        self._sequences[timeline] = value
+
+    def _log_joints(self, t: Tick) -> None:
+        """The arm's and the fingers' joint transforms at this tick, one row each, computed
+        by the URDF tree in one batch and sent as columns: a third of this thread's time
+        that logging each joint's Transform3D alone took (bench/bench_telemetry.py)."""
+        if self._tree is None:
+            return
+        import pyarrow as pa  # noqa: PLC0415 (Rerun's own dependency)
+
+        rr = self._rr
+        finger = finger_position(t.gripper_width)
+        value = {n: float(t.q[i]) for i, n in enumerate(FRANKA_JOINTS)}
+        value |= {n: finger for n in FINGER_JOINTS}
+        names = self._joint_names
+        rows = self._tree.compute_joint_transform_batches(
+            pa.array([names], pa.list_(pa.utf8())),
+            pa.array([[value[n] for n in names]], pa.list_(pa.float64())),
+        ).values  # one struct per joint
+        n = len(rows)
+        columns = rr.Transform3D.columns(
+            translation=rows.field("translation").flatten().to_numpy().reshape(n, 3),
+            quaternion=rows.field("quaternion").flatten().to_numpy().reshape(n, 4),
+            parent_frame=rows.field("parent_frame").to_pylist(),
+            child_frame=rows.field("child_frame").to_pylist(),
+        )
+        indexes = [rr.TimeColumn(TIMELINE, duration=np.full(n, t.time))]
+        indexes += [rr.TimeColumn(k, sequence=np.full(n, v)) for k, v in self._sequences.items()]
+        self._rec.send_columns("world/robot/transforms", indexes=indexes, columns=columns)
 
     def _log_reset(self, r: EpisodeReset) -> None:
         """The scene's objects at their initial poses, replacing the last episode's, and
@@ -628,8 +650,8 @@ class Telemetry:
         origin. :class:`ScenePoses` then move the object by that transform alone."""
         rr, rec = self._rr, self._rec
         rec.set_time(TIMELINE, duration=r.time)
-        rec.set_time(EPISODE, sequence=r.episode)
-        rec.set_time(EPISODE_TICK, sequence=0)
+        self._set_sequence(EPISODE, r.episode)
+        self._set_sequence(EPISODE_TICK, 0)
         for path in self._scene_paths:  # the last episode's objects go, markers and all
             rec.log(path, rr.Clear(recursive=False))
         self._scene_paths = []
@@ -680,7 +702,7 @@ class Telemetry:
             return
         rec = self._rec
         rec.set_time(TIMELINE, duration=p.time)
-        rec.set_time(EPISODE, sequence=p.state.episode)
+        self._set_sequence(EPISODE, p.state.episode)
         for o in p.state.objects:
             where = self._scene_frames.get(o.name)
             if where is None:
@@ -697,7 +719,7 @@ class Telemetry:
         rr, rec = self._rr, self._rec
         rec.set_time(TIMELINE, duration=e.time)
         if e.episode >= 0:  # the ticks that follow belong to this episode
-            rec.set_time(EPISODE, sequence=e.episode)
+            self._set_sequence(EPISODE, e.episode)
         rec.log("events", rr.TextLog(e.text, level=e.level))
         if e.success is not None:
             rec.log("episode/success", rr.Scalars(1.0 if e.success else 0.0))

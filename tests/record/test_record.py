@@ -180,7 +180,7 @@ def test_scripted_teleop_makes_a_dataset_that_checks_and_trains(sim: str, tmp_pa
     rec = read_recording(rrd)
     assert "EncodedImage:blob" in rec["/world/static_camera/image"]["columns"]
     assert "EncodedImage:blob" in rec["/world/hand_camera/image"]["columns"]
-    assert len(column_values(rec["/robot/q/j1"], EPISODE_TICK)) >= frames
+    assert len(column_values(rec["/robot/q"], EPISODE_TICK)) >= frames
     assert "Boxes3D:half_sizes" in rec["/world/scene/red_block"]["columns"]
     events = str(column_values(rec["/events"], "TextLog:text"))
     assert "saved demo_0" in events and "arm stopped (stale_action" in events, events

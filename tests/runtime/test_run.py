@@ -117,9 +117,9 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
         "/world/hand_camera/image",
         "/world/scene/red_block",
         "/world/static_camera/markers",
-        "/robot/q/j1",
-        "/robot/dq/target/j1",
-        "/robot/dq/smoothed/j1",
+        "/robot/q",
+        "/robot/dq/target",
+        "/robot/dq/smoothed",
         "/robot/gripper/width_m",
         "/latency/encode",
         "/latency/deadline_miss",
@@ -131,7 +131,7 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
     # the run's outcome among the events.
     rec = read_recording(rrd)
     assert_robot_tree(rec)
-    assert {EPISODE, EPISODE_TICK} <= rec["/robot/q/j1"]["timelines"]
+    assert {EPISODE, EPISODE_TICK} <= rec["/robot/q"]["timelines"]
     assert "EncodedImage:blob" in rec["/world/static_camera/image"]["columns"]  # JPEG
     # The fingers stay inside the URDF's limits: no warning per tick.
     assert "outside limits" not in r.stderr, r.stderr[-2000:]

@@ -157,8 +157,28 @@ def test_a_saved_recording_holds_the_robot_s_meshes_and_one_frame_tree(tmp_path:
     assert tel.dropped == 0
     rec = read_recording(rrd)
     assert_robot_tree(rec)
-    q = rec["/robot/q/j1"]
+    q = rec["/robot/q"]
     assert EPISODE in q["timelines"] and {7, 8} <= set(column_values(q, EPISODE))
+    # Every tick moves the arm's seven joints and the two fingers, on the run's timelines.
+    tf = rec["/world/robot/transforms"]
+    children = [c for row in column_values(tf, "Transform3D:child_frame") for c in row]
+    assert len(children) == 6 * 9, len(children)
+    assert set(children) == {f"panda_link{i}" for i in range(1, 8)} | {
+        "panda_leftfinger",
+        "panda_rightfinger",
+    }
+    assert {EPISODE, EPISODE_TICK, "tick", "time"} <= tf["timelines"]
+    assert sorted(set(column_values(tf, EPISODE))) == [7, 8]
+    # One entity per plot, a series per joint: one call a tick logs all seven.
+    for path, prefix in (
+        ("/robot/q", ""),
+        ("/robot/dq/target", "target "),
+        ("/robot/dq/smoothed", "smoothed "),
+    ):
+        rows = column_values(rec[path], "Scalars:scalars")
+        assert len(rows) == 6 and all(len(r) == 7 for r in rows), (path, rows)
+        names = column_values(rec[path], "SeriesLines:names")
+        assert names == [[f"{prefix}j{i}" for i in range(1, 8)]], names
     texts = str(column_values(rec["/events"], "TextLog:text"))
     assert "episode 7 success" in texts and "run completed" in texts
     assert "Points3D:positions" in rec["/world/static_camera/markers"]["columns"]
