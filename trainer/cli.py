@@ -33,7 +33,6 @@ from civil.trainer.config import DEVICES, METHODS, PRESETS, TrainConfig, preset,
 # What --set may change with --phase2-from; the rest of the recipe is the checkpoint's.
 PHASE2_SETTINGS = (
     "train.phase2_epochs",
-    "train.causal_policy_epochs",
     "train.batch_windows",
     "train.feature_shifts",
     "train.bf16",

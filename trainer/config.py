@@ -243,11 +243,6 @@ class TrainConfig:
     encoder_epochs: int = 0
     feature_shifts: int = 4  # random shifts cached per frame for the policy's epochs
     phase2_epochs: int = 20
-    # Phase 3: after phase 2, this many epochs of the policy alone on the causal encoders'
-    # cached features of the training frames (unmasked images, as the runtime feeds it,
-    # ``feature_shifts`` shifts per frame), validated through the causal encoders; the
-    # kept epoch is the best of them. 0: none (the policy stays phase 1's).
-    causal_policy_epochs: int = 0
     batch_windows: int = 32  # windows (phase 1) or frames (phase 2) per batch
     # Consecutive windows of one demonstration per chunk (frames are encoded once per chunk),
     # so a batch shows batch_windows / chunk demonstrations.
@@ -304,7 +299,6 @@ class TrainConfig:
         _positive(self, "batch_windows", "chunk", "lr", "epochs", "feature_shifts")
         _at_least(self, 0, "first_window_weight")
         _at_least(self, 0, "phase2_epochs", "encoder_epochs", "shift_px", "lr_halving_epochs")
-        _at_least(self, 0, "causal_policy_epochs")
         _at_least(self, 0, "threads", "weight_decay", "select_target_weight")
         _at_least(self, 0, "phase1_play_frames", "demos")
         _at_least(self, -1, "play")
@@ -359,7 +353,6 @@ class TrainConfig:
             )
         d.setdefault("encoder_epochs", 0)  # saved before the policy's cached-feature epochs
         d.setdefault("feature_shifts", 4)
-        d.setdefault("causal_policy_epochs", 0)  # saved before phase 3
         d.setdefault("lr_schedule", "halving")  # saved before the cosine schedule
         d.setdefault("device", "cpu")
         return cls(**d)

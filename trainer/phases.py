@@ -10,10 +10,6 @@ epochs when every epoch is end to end).
 Phase 2 (``civil.trainer.losses.Phase2``): the causal encoders, from f_psi, regress f_psi's
 features of the masked images, computed once per frame and cached shift; each epoch's
 causal encoders are validated through the frozen policy, and the best is kept.
-
-Phase 3 (``causal_policy_epochs``): the policy alone, on the causal encoders' cached
-features of the training frames, the features it is given at run time; validated through
-the causal encoders, the best epoch kept.
 """
 
 from __future__ import annotations
@@ -273,56 +269,5 @@ def phase2(model: CivilModel, run: Run) -> None:
             train_explicit=run.mean(float(sums[1])),
             train_causal=run.mean(float(sums[0])),
             train_policy_first=NAN,
-        )
-    model.load_state_dict(best[1])
-
-
-def phase3(model: CivilModel, run: Run) -> None:
-    """The policy on the causal encoders' features; leaves the kept epoch's weights in
-    ``model`` (the causal encoders and f_psi as phase 2 left them)."""
-    cfg, sw = run.config, run.config.switches
-    assert model.causal is not None
-    model.requires_grad_(False)
-    model.policy.requires_grad_(True)
-    losses = Phase1(
-        model,
-        run.frames,
-        sw.marker_loss,
-        True,
-        cfg.first_window_weight,
-        run.reached(model) if cfg.select_target_weight else None,
-        cfg.select_target_weight,
-    )
-    # The causal encoders' features of the unmasked training images, per cached shift.
-    cache = encode(
-        model.causal, run.frames, run.frames_of(run.train_eps), False, run.device,
-        cfg.feature_shifts, cfg.shift_px, cfg.seed + 2,
-    )  # fmt: skip
-    val = run.encode_val(model.causal, False)
-    params = list(model.policy.parameters())
-    opt, sched = _optimiser(params, run, cfg.causal_policy_epochs)
-    best = (float("inf"), copy.deepcopy(model.state_dict()))
-    start, best = run.resume(3, model, opt, sched, best)
-    step = wrap(losses, run.device)
-    for epoch in range(start, cfg.causal_policy_epochs):
-        model.train()
-        model.encoders.eval()
-        model.causal.eval()
-        sums = _policy_epoch(step, run, epoch, opt, params, cache)
-        sched.step()
-        best = run.end_epoch(
-            model,
-            best,
-            3,
-            epoch,
-            run.validation(model, val, sums[0]),
-            {"policy": sums[0]},
-            opt,
-            sched,
-            train_policy=run.mean(sums[0]),
-            train_explicit=NAN,
-            train_causal=NAN,
-            train_policy_first=run.mean(sums[2]),
-            val_causal=NAN,
         )
     model.load_state_dict(best[1])

@@ -182,8 +182,7 @@ class Run:
     ) -> tuple[float, dict]:
         """Record an epoch, write the training state, report it, and return the best
         (score, state_dict) so far; an epoch that ``keeps`` not is never the best."""
-        phase2_rows = self.history.phase.count(2)  # a checkpoint's, where phase 3 keeps them
-        first = (0, self.config.epochs, self.config.epochs + phase2_rows)[phase - 1]
+        first = 0 if phase == 1 else self.config.epochs
         if keeps and not (math.isfinite(val.objective) and math.isfinite(val.action_mse)):
             raise TrainingError(
                 f"phase {phase} validation is {val.objective} (action MSE {val.action_mse}) "
@@ -205,8 +204,7 @@ class Run:
             best = (score, copy.deepcopy(model.state_dict()))
         self.save(phase, epoch, model, opt, sched, best)
         if self.progress:
-            cfg = self.config
-            total = (cfg.epochs, cfg.phase2_epochs, cfg.causal_policy_epochs)[phase - 1]
+            total = self.config.epochs if phase == 1 else self.config.phase2_epochs
             self.progress(f"phase {phase}", epoch, total, {**shown, "val": val.action_mse})
         return best
 
@@ -222,8 +220,7 @@ def train(
     """Train a model from a dataset; returns the best model by validation objective.
 
     With ``phase1_from`` (a checkpoint of a method with phase 2, trained on this dataset)
-    phase 1 is taken from it as it stands and only the causal encoders are trained anew;
-    with ``phase2_epochs`` 0 its causal encoders are kept too, and only phase 3 trains.
+    phase 1 is taken from it as it stands and only the causal encoders are trained anew.
 
     With ``state`` the training writes its state there after every epoch
     (``civil.trainer.state``) and, if a state is there already, goes on from it: it must
@@ -246,6 +243,8 @@ def _train(
     phase1_from: Checkpoint | None,
     state: Path | None,
 ) -> TrainResult:
+    from civil.trainer.phases import phase1, phase2  # noqa: PLC0415 (they import Run)
+
     t0 = time.perf_counter()
     rank, world = rank_and_world()
     if state is not None and world > 1:
@@ -270,7 +269,7 @@ def _train(
         history = History.from_dict(resumed.history)
         rng.bit_generator.state = resumed.rng
         t0 -= resumed.seconds
-    if phase1_from is not None:  # a resumed state's history holds its rows already
+    if phase1_from is not None:  # a resumed state's history holds phase 1's rows already
         model = _phase1_of(
             phase1_from, config, meta.task, train_eps, history if resumed is None else History()
         )
@@ -286,7 +285,12 @@ def _train(
         frames.to(device.torch), train_eps, val_eps, config, device, rng, history, progress,
         t0, state, data_id, resumed,
     )  # fmt: skip
-    _phases(model, run, phase1_from)
+    if resumed is not None and resumed.phase == 2:
+        model.load_state_dict(resumed.model)  # phase 1 was done
+    elif phase1_from is None:
+        phase1(model, run)
+    if config.switches.phase2 and config.phase2_epochs > 0:
+        phase2(model, run)
     model = model.cpu().eval()
     out_meta = {
         "task": meta.task,
@@ -312,25 +316,6 @@ def _train(
     return TrainResult(
         model, config, history.as_dict(), out_meta, train_eps, val_eps, time.perf_counter() - t0
     )
-
-
-def _phases(model: CivilModel, run: Run, phase1_from: Checkpoint | None) -> None:
-    """The training's phases, from where a resumed state left them: phase 1 unless it
-    came from a checkpoint, phase 2 where it has epochs, phase 3 where there are causal
-    encoders (trained here, or the checkpoint's kept by 0 phase-2 epochs)."""
-    from civil.trainer.phases import phase1, phase2, phase3  # noqa: PLC0415 (they import Run)
-
-    cfg, resumed = run.config, run.resumed
-    if resumed is not None and resumed.phase >= 2:
-        model.load_state_dict(resumed.model)  # phase 1 was done (and phase 2, in phase 3)
-    elif phase1_from is None:
-        phase1(model, run)
-    if not cfg.switches.phase2:
-        return
-    if cfg.phase2_epochs > 0 and (resumed is None or resumed.phase <= 2):
-        phase2(model, run)
-    if cfg.causal_policy_epochs > 0 and (cfg.phase2_epochs > 0 or phase1_from is not None):
-        phase3(model, run)
 
 
 def _data_id(frames: Frames, train_eps: list[int], val_eps: list[int]) -> dict[str, Any]:
@@ -388,8 +373,7 @@ def _phase1_of(
     ck: Checkpoint, config: TrainConfig, task: str, train_eps: list[int], history: History
 ) -> CivilModel:
     """The model of ``ck`` with its phase 1 (f_psi, the policy, the normalisation) kept,
-    and with ``phase2_epochs`` 0 its phase 2 (the causal encoders) too; refused unless it
-    was trained the way ``config`` says on this dataset's episodes."""
+    refused unless it was trained the way ``config`` says on this dataset's episodes."""
     if not config.switches.phase2:
         raise TrainingError(f"method {config.method} has no phase 2 to train anew")
     if ck.config.method != config.method or ck.config.model != config.model:
@@ -403,11 +387,8 @@ def _phase1_of(
             f"(task {ck.meta.get('task')!r}, not {task!r}, or another split)"
         )
     recorded = History.from_dict(ck.history)  # an older checkpoint's missing columns: NaN
-    kept = (1,) if config.phase2_epochs else (1, 2)
-    if 2 in kept and 2 not in recorded.phase:
-        raise TrainingError("the checkpoint has no phase 2 to keep (give --phase2-epochs)")
     for k, column in recorded.__dict__.items():
         getattr(history, k).extend(
-            x for x, ph in zip(column, recorded.phase, strict=True) if ph in kept
+            x for x, ph in zip(column, recorded.phase, strict=True) if ph == 1
         )
     return ck.model

@@ -48,13 +48,9 @@ def _same_history(a: dict, b: dict) -> None:
 
 
 @pytest.mark.parametrize(
-    ("epochs", "encoder_epochs", "phase2", "phase3", "stop"),
-    [(2, 0, 2, 0, 0), (3, 1, 0, 0, 1), (1, 0, 1, 2, 0)],
-    ids=[
-        "end to end, both phases",
-        "stopped in the policy's epochs on cached features",
-        "stopped in phase 3",
-    ],
+    ("epochs", "encoder_epochs", "phase2", "stop"),
+    [(2, 0, 2, 0), (3, 1, 0, 1)],
+    ids=["end to end, both phases", "stopped in the policy's epochs on cached features"],
 )
 def test_a_resumed_training_takes_the_steps_of_an_uninterrupted_one(
     tiny_pick_dataset: Path,
@@ -62,11 +58,10 @@ def test_a_resumed_training_takes_the_steps_of_an_uninterrupted_one(
     epochs: int,
     encoder_epochs: int,
     phase2: int,
-    phase3: int,
     stop: int,
 ) -> None:
     cfg = tiny("civil", epochs=epochs, phase2=phase2, encoder_epochs=encoder_epochs)
-    cfg = replace(cfg, bf16=False, demos=4, play=1, causal_policy_epochs=phase3)
+    cfg = replace(cfg, bf16=False, demos=4, play=1)
     whole = train(tiny_pick_dataset, cfg)
     state = tmp_path / "model.pt.state"
     with pytest.raises(_Stop):  # stopped after phase 1's epoch ``stop``
@@ -77,13 +72,9 @@ def test_a_resumed_training_takes_the_steps_of_an_uninterrupted_one(
         with pytest.raises(_Stop):  # went on, and stopped again after phase 2's first epoch
             train(tiny_pick_dataset, cfg, progress=_stop_after(2, 0), state=state)
         assert (load_state(state).phase, load_state(state).epoch) == (2, 0)
-    if phase3:
-        with pytest.raises(_Stop):  # and once more after phase 3's first epoch
-            train(tiny_pick_dataset, cfg, progress=_stop_after(3, 0), state=state)
-        assert (load_state(state).phase, load_state(state).epoch) == (3, 0)
     resumed = train(tiny_pick_dataset, cfg, state=state)
     _same_history(resumed.history, whole.history)
-    assert resumed.history["phase"] == [1] * epochs + [2] * phase2 + [3] * phase3
+    assert resumed.history["phase"] == [1] * epochs + [2] * phase2
     if encoder_epochs:  # the kept epoch is one of the policy's, after the stop
         assert np.isnan(resumed.history["val_select"][:encoder_epochs]).all()
     a, b = whole.model.state_dict(), resumed.model.state_dict()

@@ -457,40 +457,6 @@ def test_phase2_keeps_the_epoch_best_by_its_selection(tiny_pick_dataset: Path) -
     assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
 
 
-def test_phase3_trains_the_policy_alone_on_the_causal_encoders_features(
-    tiny_pick_dataset: Path,
-) -> None:
-    """After phase 2, the policy's epochs on the causal encoders' features of the unmasked
-    images: f_psi and the causal encoders stay as phase 2 left them, the policy moves, the
-    kept epoch is phase 3's best and its validation is the policy's through the causal
-    encoders."""
-    from civil.trainer.history import History
-    from civil.trainer.validation import validate
-
-    cfg = replace(tiny("civil", epochs=1, phase2=1), val_fraction=0.34, bf16=False)
-    before = train(tiny_pick_dataset, cfg)
-    after = train(tiny_pick_dataset, replace(cfg, causal_policy_epochs=3))
-    h = {k: np.asarray(v) for k, v in after.history.items()}
-    assert list(h["phase"]) == [1, 2, 3, 3, 3]
-    assert list(h["epoch"]) == [0, 1, 2, 3, 4]
-    p3 = h["phase"] == 3
-    assert np.isfinite(h["train_policy"][p3]).all() and np.isnan(h["val_causal"][p3]).all()
-    a, b = before.model.state_dict(), after.model.state_dict()
-    frozen = [k for k in a if k.startswith(("encoders.", "causal."))]
-    assert frozen and all(torch.equal(a[k], b[k]) for k in frozen)
-    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("policy."))
-    kept = History.from_dict(after.history).kept()
-    assert h["phase"][kept] == 3 and h["val_select"][kept] == min(h["val_select"][p3])
-    frames = load_frames(tiny_pick_dataset)
-    m = after.model
-    val_frames = episode_frames(frames.episodes, after.val_episodes)
-    got = encode(m.causal, frames, val_frames, False, CPU)
-    policy = validate(m, frames, after.val_episodes, got, after.config.first_window_weight)
-    assert policy.objective == pytest.approx(h["val_policy"][kept], rel=1e-5)
-    bc = train(tiny_pick_dataset, replace(tiny("bc", epochs=1), causal_policy_epochs=3))
-    assert bc.history["phase"] == [1]  # no causal encoders, no phase 3
-
-
 def test_the_fast_preset_detaches_the_explicit_features_and_the_paper_preset_does_not() -> None:
     assert preset("fast", "civil").detach_explicit
     assert not preset("paper", "civil").detach_explicit
@@ -698,35 +664,6 @@ def test_phase2_from_keeps_phase1_and_trains_the_causal_encoders_anew(
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "x.pt").exists()
-
-
-def test_phase2_from_with_no_phase2_epochs_keeps_both_phases_and_trains_phase3(
-    tiny_pick_dataset: Path, tmp_path: Path, capsys
-) -> None:
-    from civil.trainer.cli import main
-
-    first, again, bare = tmp_path / "first.pt", tmp_path / "again.pt", tmp_path / "bare.pt"
-    data = str(tiny_pick_dataset)
-    fresh = ["--no-progress", "--demos", "4", "--epochs", "1", "--set", "train.precise_norm=0"]
-    assert main([data, "--out", str(first), "--phase2-epochs", "1", *fresh]) == 0
-    phase3 = ["--phase2-epochs", "0", "--set", "train.causal_policy_epochs=2", "--no-progress"]
-    assert main([data, "--phase2-from", str(first), "--out", str(again), *phase3]) == 0
-    a, b = load_checkpoint(first), load_checkpoint(again)
-    assert a.history["phase"] == [1, 2] and b.history["phase"] == [1, 2, 3, 3]
-    assert b.history["epoch"] == [0, 1, 2, 3]
-    assert b.history["val_causal"][:2] == a.history["val_causal"]
-    sa, sb = a.model.state_dict(), b.model.state_dict()
-    kept = [k for k in sa if k.startswith(("encoders.", "causal."))]
-    assert kept and all(torch.equal(sa[k], sb[k]) for k in kept)
-    assert any(not torch.equal(sa[k], sb[k]) for k in sa if k.startswith("policy."))
-    # A checkpoint without phase 2 has no causal encoders to keep: one line.
-    assert main([data, "--out", str(bare), "--phase2-epochs", "0", *fresh]) == 0
-    capsys.readouterr()
-    out = tmp_path / "x.pt"
-    assert main([data, "--phase2-from", str(bare), "--out", str(out), *phase3]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "no phase 2 to keep" in err, err
-    assert not out.exists()
 
 
 def test_phase2_from_refuses_a_model_of_other_episodes(tiny_pick_dataset: Path) -> None:
