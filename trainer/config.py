@@ -81,7 +81,11 @@ _RETIRED_TRAIN = {
     "phase2_policy_weight": 0.0,
     "phase2_select": "action",
     "route_by_label": False,
+    # phase 3, the policy's epochs on the causal encoders' features (34th round; 0: none)
+    "causal_policy_epochs": 0,
 }
+# Where a retired setting's code is kept, where not under research-r30.
+_RETIRED_TAG = {"causal_policy_epochs": "research-r34"}
 
 
 class RetiredSettingError(ValueError):
@@ -113,7 +117,7 @@ def _drop_retired(
         elif value != kept:
             raise RetiredSettingError(
                 f"a model trained with {section}.{key}={value!r}, an option this version no "
-                "longer has (docs/decisions.md; tag research-r30)"
+                f"longer has (docs/decisions.md; tag {_RETIRED_TAG.get(key, 'research-r30')})"
             )
     return d
 

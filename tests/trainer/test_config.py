@@ -178,6 +178,7 @@ def test_an_old_config_with_the_kept_settings_loads() -> None:
         ("train", "causal_loss", "standardised"),
         ("train", "phase2_policy_weight", 0.5),
         ("train", "route_by_label", True),
+        ("train", "causal_policy_epochs", 20),
     ],
 )
 def test_an_old_config_with_a_retired_option_is_refused_by_name(
@@ -189,6 +190,13 @@ def test_an_old_config_with_a_retired_option_is_refused_by_name(
         TrainConfig.from_dict(d)
     assert f"{section}.{key}={value!r}" in str(err.value) and "\n" not in str(err.value)
     assert isinstance(err.value, ValueError)
+
+
+def test_a_config_of_the_round_that_had_phase_3_loads_where_it_was_off() -> None:
+    d = preset("fast", "civil").to_dict()
+    assert TrainConfig.from_dict({**d, "causal_policy_epochs": 0}) == preset("fast", "civil")
+    with pytest.raises(RetiredSettingError, match="tag research-r34"):
+        TrainConfig.from_dict({**d, "causal_policy_epochs": 20})
 
 
 def test_the_blend_gate_of_an_old_config_is_refused() -> None:
