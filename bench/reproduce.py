@@ -78,7 +78,7 @@ from typing import Any
 
 from civil.sim_robot.collect import SUCCESS_TAIL
 from civil.trainer.checkpoint import CheckpointError, load_checkpoint
-from civil.trainer.config import PRESETS, preset
+from civil.trainer.config import PRESETS, RetiredSettingError, TrainConfig, preset
 from civil.trainer.state import StateError, load_state, state_path
 
 METHODS = ("civil", "bc", "explicit", "implicit")
@@ -287,6 +287,18 @@ def _first_difference(recorded: dict, now: dict, prefix: str = "train.") -> str 
     return None
 
 
+def _config_difference(recorded: dict, now: dict) -> str | None:
+    """Where a recorded config differs from ``now``, read as this version reads it: a
+    setting since retired, at the value this version keeps, is no difference."""
+    try:
+        then = json.loads(json.dumps(TrainConfig.from_dict(recorded).to_dict()))
+    except RetiredSettingError as exc:
+        return str(exc)
+    except (KeyError, TypeError, ValueError):
+        then = recorded  # the first difference says what it lacks
+    return _first_difference(then, now)
+
+
 def check_recipe(out: Path, recipe: dict[str, Any]) -> str | None:
     """Record a folder's recipe (``recipe_of``), or say in one line why the recorded one is
     not today's. The commit may differ; a method the folder has not trained yet is added."""
@@ -303,7 +315,7 @@ def check_recipe(out: Path, recipe: dict[str, Any]) -> str | None:
         return refuse + f"with the {recorded['preset']} preset, not {recipe['preset']}"
     for method, config in recipe["configs"].items():
         if method in recorded["configs"]:
-            diff = _first_difference(recorded["configs"][method], config)
+            diff = _config_difference(recorded["configs"][method], config)
             if diff:
                 return refuse + f"with another {recipe['preset']} preset for {method} ({diff})"
     if recorded.get("success_tail") != recipe["success_tail"]:

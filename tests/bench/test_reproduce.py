@@ -312,6 +312,18 @@ def test_a_folder_records_its_preset_and_refuses_another(reproduce, tmp_path: Pa
         assert exc.value.code == 2 and "use another --out" in err and says in err, err
         last = err.strip().splitlines()[-1]  # one line: the folder, the method, the field
         assert str(out) in last and "for civil" in last and says in last, last
+    # A setting since retired, at the value this version keeps, is the same recipe; at
+    # another it is refused by name.
+    retired = json.loads(json.dumps(recorded))
+    retired["configs"]["civil"]["causal_policy_epochs"] = 0
+    path.write_text(json.dumps(retired))
+    assert reproduce.main([*dry, "--methods", "civil"]) == 0
+    retired["configs"]["civil"]["causal_policy_epochs"] = 20
+    path.write_text(json.dumps(retired))
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main([*dry, "--methods", "civil"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "causal_policy_epochs=20" in err and "research-r34" in err
     path.write_text(json.dumps(recorded))
     with pytest.raises(SystemExit) as exc:
         reproduce.main([*dry, "--methods", "civil", "--preset", "paper"])
