@@ -24,30 +24,12 @@ from civil.runtime.protocol import (
     ResetRequest,
 )
 from civil.runtime.transport import Latest, open_client_session
+from tests.sim_robot.test_driver import Recorder
 
 pytestmark = pytest.mark.realtime
 
 HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 LIMITS = scale_velocity(FR3, 0.25)  # what civil-franka enforces by default
-
-
-class Recorder:
-    """Every message on a key with its local receipt time."""
-
-    def __init__(self, session, key: str, decode) -> None:
-        self.items: list = []
-        self.times: list[float] = []
-        self._lock = threading.Lock()
-        self.sub = Latest(session, key, decode, on_message=self._add)
-
-    def _add(self, msg) -> None:
-        with self._lock:
-            self.items.append(msg)
-            self.times.append(time.monotonic())
-
-    def since(self, t0: float) -> list:
-        with self._lock:
-            return [m for m, t in zip(self.items, self.times, strict=True) if t >= t0]
 
 
 def stream(session, keys: Keys, dq, seconds: float, gripper: float = 0.0, ttl: float = 0.05):
