@@ -554,6 +554,7 @@ def run(
                         if st is not None and st.episode == reply.episode
                         else -1.0,
                     )
+                    log.info("episode %d: running (the driver's episode %d)", i, reply.episode)
                     outcome = loop.run_episode(reply.episode)
                 except SafetyStop as exc:
                     if exc.reason == "no_camera":
