@@ -143,10 +143,14 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
 
 
 def run_command(
-    prog: str, args: argparse.Namespace, on_episode: Callable[[Summary], None] | None = None
+    prog: str,
+    args: argparse.Namespace,
+    on_episode: Callable[[Summary], None] | None = None,
+    on_end: Callable[[], None] | None = None,
 ) -> tuple[int, Summary | None]:
     """Run with signal handling; returns the exit status and the summary (None if it
-    could not start)."""
+    could not start). ``on_end`` runs when the run has ended, before its last line is
+    printed (civil-eval closes its progress bar there, so that the line comes last)."""
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(levelname)s %(name)s: %(message)s",
@@ -158,16 +162,21 @@ def run_command(
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    refused: Exception | None = None
     try:
         summary = run(settings_from(args), stop, on_episode)
     except (RunError, CameraError, TelemetryError, ValueError) as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 2, None
+        refused = exc
     finally:
         # The arm is at rest and the driver stopped: from here a signal ends the process at
         # once, whatever the Rerun SDK still waits on at exit.
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if on_end is not None:
+            on_end()
+    if refused is not None:
+        print(f"{prog}: {refused}", file=sys.stderr)
+        return 2, None
     if summary.stopped_by is not None:
         print(f"{prog}: arm stopped ({summary.stopped_by}): {summary.stop_detail}", file=sys.stderr)
         return 1, summary

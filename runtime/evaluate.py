@@ -115,6 +115,7 @@ class _Progress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+            self._bar = None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     progress = _Progress(args.episodes, enabled=not args.no_progress)
     try:
-        code, summary = run_command("civil-eval", args, progress)
+        code, summary = run_command("civil-eval", args, progress, on_end=progress.close)
     finally:
         progress.close()
     if summary is None:

@@ -30,11 +30,16 @@ def _summary(episodes: int, task: str = "pick") -> Summary:
 @pytest.fixture
 def fake_run(monkeypatch: pytest.MonkeyPatch) -> None:
     def run_command(
-        prog: str, args: argparse.Namespace, on_episode: Callable[[Summary], None] | None = None
+        prog: str,
+        args: argparse.Namespace,
+        on_episode: Callable[[Summary], None] | None = None,
+        on_end: Callable[[], None] | None = None,
     ) -> tuple[int, Summary]:
         for n in range(1, args.episodes + 1):
             if on_episode is not None:
                 on_episode(_summary(n))
+        if on_end is not None:
+            on_end()
         return 0, _summary(args.episodes)
 
     monkeypatch.setattr(evaluate, "run_command", run_command)
@@ -71,3 +76,25 @@ def test_a_run_that_finished_says_completed(capsys: pytest.CaptureFixture[str]) 
     s.stopped_by = "stale_camera"
     print_summary(s, as_json=False)
     assert "stopped by stale_camera" in capsys.readouterr().out
+
+
+def test_eval_s_last_line_is_why_the_arm_stopped_after_the_bar(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The progress bar is closed before the stop's line is printed, so that the line is
+    the last on stderr (what a script that keeps the last line, as bench/reproduce.py
+    does, reports)."""
+    from civil.runtime import cli
+
+    def run(_settings, _stop, on_episode) -> Summary:
+        on_episode(_summary(1))
+        s = _summary(1)
+        s.stopped_by, s.stop_detail = "joint_limit", "joint 4 past its limit"
+        return s
+
+    monkeypatch.setattr(cli, "run", run)
+    assert evaluate.main(["--episodes", "3", "--plot", str(tmp_path / "p.png")]) == 1
+    err = capsys.readouterr().err
+    assert "1/3" in err  # the bar ran
+    last = err.replace("\r", "\n").strip().splitlines()[-1]
+    assert last == "civil-eval: arm stopped (joint_limit): joint 4 past its limit", err
