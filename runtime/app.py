@@ -22,7 +22,7 @@ import zenoh
 from civil.runtime.cameras import Camera, OpenCVCamera, ZenohCamera
 from civil.runtime.controller import ArmController, ControllerConfig
 from civil.runtime.limits import LimitsError, limits_for_robot, query_robot_info
-from civil.runtime.loop import LoopConfig, PolicyLoop, SafetyStop
+from civil.runtime.loop import EpisodeOutcome, LoopConfig, PolicyLoop, SafetyStop
 from civil.runtime.model_dir import ModelDirError
 from civil.runtime.policy import PolicyRunner
 from civil.runtime.protocol import (
@@ -104,6 +104,9 @@ class RunSettings:
     # from its reset, at most this many times in the whole run. The arm still stops under
     # the jerk limits first, and every retry is recorded in the summary.
     retries: int = 0
+    # civil-eval only: an episode ended by one of these safety stops (the policy drove the
+    # arm there) counts as failed once the arm is at rest, and the run goes on.
+    fail_episode_on: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.retries < 0:
@@ -559,22 +562,38 @@ def run(
                 except SafetyStop as exc:
                     if exc.reason == "no_camera":
                         raise RunError(str(exc)) from None  # it cannot start
-                    if exc.reason not in RETRIABLE or len(summary.retried) >= settings.retries:
+                    failed = exc.reason in settings.fail_episode_on
+                    if not failed and (
+                        exc.reason not in RETRIABLE or len(summary.retried) >= settings.retries
+                    ):
                         raise
                     if not controller.stop_motion():
                         raise SafetyStop(
                             exc.reason, f"{exc}; the arm did not come to rest"
                         ) from None
-                    summary.retried.append({"index": i, "reason": exc.reason, "detail": str(exc)})
-                    log.warning("episode %d stopped (%s), arm at rest; running it again", i, exc)
-                    telemetry.put(
-                        Event(
-                            time.monotonic() - loop.t0,
-                            f"safety stop: {exc}; episode run again",
-                            level="WARN",
+                    if not failed:
+                        summary.retried.append(
+                            {"index": i, "reason": exc.reason, "detail": str(exc)}
                         )
+                        log.warning(
+                            "episode %d stopped (%s), arm at rest; running it again", i, exc
+                        )
+                        telemetry.put(
+                            Event(
+                                time.monotonic() - loop.t0,
+                                f"safety stop: {exc}; episode run again",
+                                level="WARN",
+                            )
+                        )
+                        continue
+                    # The policy drove the arm there: a failed episode; the run goes on.
+                    log.warning("episode %d failed (%s), arm at rest", i, exc)
+                    telemetry.put(
+                        Event(time.monotonic() - loop.t0, f"episode failed: {exc}", level="WARN")
                     )
-                    continue
+                    outcome, ended_by = EpisodeOutcome(False, 0, 0.0), exc.reason
+                else:
+                    ended_by = None
                 summary.episodes += 1
                 summary.successes += int(outcome.success)
                 summary.per_episode.append(
@@ -586,6 +605,7 @@ def run(
                         "seen": meta.get("seen"),
                         "seed": meta.get("seed"),
                         "target_xy": _target_xy(meta),
+                        "ended_by": ended_by,  # the safety stop that failed it, if one did
                     }
                 )
                 log.info(

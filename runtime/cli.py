@@ -139,6 +139,7 @@ def settings_from(args: argparse.Namespace) -> RunSettings:
         cameras=tuple(parse_camera(c) for c in args.camera),
         threads=args.threads,
         retries=getattr(args, "retries", 0),  # civil-eval's option; civil-run never retries
+        fail_episode_on=getattr(args, "fail_episode_on", ()),  # civil-eval's (evaluate.py)
     )
 
 

@@ -13,7 +13,10 @@ A safety stop stops the arm under the jerk limits and ends the evaluation with e
 status 1, as in ``civil-run``. With ``--retries N``, an episode stopped because the machine
 fell behind (stale camera frames or joint states, missed deadlines) is instead run again
 from its reset, N times at most in the whole evaluation; the summary counts the retries
-and their reasons. Other stops (the driver lost, a signal, NaN from the model) always end it.
+and their reasons. A joint the policy drove past its limit (``joint_limit``) fails that
+episode once the arm is braked to rest (``ended_by`` in the episode's record) and the
+evaluation goes on. Other stops (the driver lost, a signal, NaN from the model) always end
+it.
 
 A progress bar (episodes done, successes so far) runs on stderr, never on the ``--json``
 line; ``--no-progress`` turns it off.
@@ -32,6 +35,9 @@ import numpy as np
 
 from civil.runtime.app import Summary
 from civil.runtime.cli import add_run_arguments, exit_status, run_command
+
+# Safety stops that fail the episode the policy caused them in, not the evaluation.
+FAILING_STOPS = ("joint_limit",)
 
 
 def plot(summary: Summary, path: Path, title: str) -> None:
@@ -138,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     args = p.parse_args(argv)
+    args.fail_episode_on = FAILING_STOPS
     progress = _Progress(args.episodes, enabled=not args.no_progress)
     try:
         code, summary = run_command("civil-eval", args, progress, on_end=progress.close)
@@ -173,7 +180,10 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 | {
                     "per_episode": [
-                        {k: e[k] for k in ("seed", "seen", "success", "steps", "target_xy")}
+                        {
+                            k: e[k]
+                            for k in ("seed", "seen", "success", "steps", "target_xy", "ended_by")
+                        }
                         for e in summary.per_episode
                     ]
                 }

@@ -22,7 +22,14 @@ def _summary(episodes: int, task: str = "pick") -> Summary:
         s.episodes += 1
         s.successes += i % 2
         s.per_episode.append(
-            {"seed": i, "seen": True, "success": bool(i % 2), "steps": 5, "target_xy": None}
+            {
+                "seed": i,
+                "seen": True,
+                "success": bool(i % 2),
+                "steps": 5,
+                "target_xy": None,
+                "ended_by": None,
+            }
         )
     return s
 

@@ -351,6 +351,35 @@ def test_civil_run_stops_with_joint_limit_when_a_joint_is_past_it() -> None:
         d.close()
 
 
+def test_civil_eval_fails_the_episode_a_joint_limit_ends_and_goes_on(tmp_path: Path) -> None:
+    """In an evaluation a joint the policy drove past its limit is a failed episode: the
+    arm is braked to rest, the episode recorded with why it ended, and the run completes."""
+    d = MiniDriver("pastlimit-eval")
+    try:
+        proc = subprocess.Popen(
+            [
+                sys.executable, "-m", "civil.runtime.evaluate", "--attach", "--robot",
+                d.keys.robot, "--zenoh-endpoint", d.settings.endpoint, "--episodes", "1",
+                "--json", "--no-progress", "--plot", str(tmp_path / "p.png"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        when_commanding(d, 100, lambda: d.push_joint(3, FRANKA.q_max[3] + 0.02))
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err[-2000:]
+        s = last_json(out)
+        assert s["stopped_by"] is None and s["episodes"] == 1 and s["successes"] == 0, s
+        assert s["per_episode"][0]["ended_by"] == "joint_limit", s
+        assert "episode 0 failed" in err and "joint 4" in err
+        time.sleep(0.3)
+        cmds = d.commands()
+        assert cmds and abs(cmds[-1].command.dq).max() < 1e-4  # the arm at rest
+    finally:
+        d.close()
+
+
 def _civil_run(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "civil.runtime.cli", *args],
