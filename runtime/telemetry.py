@@ -462,6 +462,7 @@ class Telemetry:
         rec = self._rec
         self._tree: Any = None  # the Franka's URDF tree, where it could be logged
         self._joint_names: list[str] = []  # its joints that the ticks move
+        self._joint_names_arrow: Any = None  # the same, as the tree's batch call takes them
         self._sequences: dict[str, int] = {}  # the sequence timelines' current values
         self._scene_paths: list[str] = []  # entities the last EpisodeReset logged
         self._scene_episode = -1  # the last EpisodeReset's episode
@@ -477,6 +478,9 @@ class Telemetry:
                 tree.log_to_recording(rec)  # meshes as static assets, once
                 present = {j.name for j in tree.joints()}
                 self._joint_names = [n for n in FRANKA_JOINTS + FINGER_JOINTS if n in present]
+                import pyarrow as pa  # noqa: PLC0415 (Rerun's own dependency)
+
+                self._joint_names_arrow = pa.array([self._joint_names], pa.list_(pa.utf8()))
                 self._tree = tree
             except Exception as exc:
                 log.warning("Rerun: the Franka model could not be logged (%s)", exc)
@@ -627,7 +631,7 @@ class Telemetry:
         value |= {n: finger for n in FINGER_JOINTS}
         names = self._joint_names
         rows = self._tree.compute_joint_transform_batches(
-            pa.array([names], pa.list_(pa.utf8())),
+            self._joint_names_arrow,  # built once
             pa.array([[value[n] for n in names]], pa.list_(pa.float64())),
         ).values  # one struct per joint
         n = len(rows)
