@@ -464,6 +464,7 @@ def run(
     telemetry: Telemetry | None = None
     cameras: dict[str, Camera] = {}
     controller: ArmController | None = None
+    loop: PolicyLoop | None = None
     session: zenoh.Session | None = None
     try:
         try:
@@ -658,6 +659,8 @@ def run(
             summary.command_gap_ms_max = controller.stats.max_command_gap_s * 1e3
             summary.command_put_errors = controller.stats.put_errors
             summary.controller_realtime = controller.stats.realtime
+        if loop is not None:
+            loop.close()
         for cam in cameras.values():
             cam.close()
         if telemetry is not None:

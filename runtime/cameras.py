@@ -37,6 +37,11 @@ class Camera(Protocol):
 
     def latest(self) -> Frame | None: ...
 
+    def wait_newer(self, after: float, timeout: float) -> Frame | None:
+        """The newest frame once one arrived after local time ``after`` (its ``received``),
+        waiting up to ``timeout`` s (None if none did)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -61,6 +66,11 @@ class ZenohCamera:
             return None
         return Frame(to_rgb(msg), msg.capture_time, received, msg.seq)
 
+    def wait_newer(self, after: float, timeout: float) -> Frame | None:
+        if self._sub.wait_newer(after, timeout) is None:
+            return None
+        return self.latest()
+
     @property
     def dropped(self) -> int:
         return self._sub.counter.dropped
@@ -83,7 +93,7 @@ class OpenCVCamera:
         self._is_file = isinstance(source, str)
         fps = self._cap.get(cv2.CAP_PROP_FPS)
         self._period = 1.0 / fps if self._is_file and fps and fps > 0 else 0.0
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self._latest: Frame | None = None
         self._stop = threading.Event()
         self.ended = False
@@ -103,12 +113,21 @@ class OpenCVCamera:
             seq += 1
             with self._lock:
                 self._latest = Frame(np.ascontiguousarray(bgr[:, :, ::-1]), now, now, seq)
+                self._lock.notify_all()
             if self._period:
                 self._stop.wait(max(0.0, t0 + seq * self._period - time.monotonic()))
 
     def latest(self) -> Frame | None:
         with self._lock:
             return self._latest
+
+    def wait_newer(self, after: float, timeout: float) -> Frame | None:
+        with self._lock:
+            self._lock.wait_for(
+                lambda: self._latest is not None and self._latest.received > after, timeout
+            )
+            f = self._latest
+            return f if f is not None and f.received > after else None
 
     def close(self) -> None:
         self._stop.set()

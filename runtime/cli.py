@@ -209,6 +209,12 @@ def print_summary(summary: Summary, as_json: bool) -> None:
             f"telemetry dropped {s['telemetry_dropped']}; "
             + ("completed" if s["stopped_by"] is None else f"stopped by {s['stopped_by']}")
         )
+    if s.get("encode_static_ms_p50") is not None:
+        print(
+            f"encoders per frame p50 static {s['encode_static_ms_p50']:.2f} ms, ego "
+            f"{s['encode_ego_ms_p50']:.2f} ms; frame to target p50 "
+            f"{s['frame_to_target_ms_p50']:.1f} ms, p99 {s['frame_to_target_ms_p99']:.1f} ms"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,11 @@
 """The on-robot loop, one policy tick at a time:
 
-    observe -> encode -> policy -> Ruckig (controller thread) -> publish -> log
+    observe -> policy -> Ruckig (controller thread) -> publish -> log
 
-at the policy rate stored in the model's metadata. Anything unsafe raises
+at the policy rate stored in the model's metadata, on the newest features of each camera,
+which its own thread encodes as each frame arrives (``civil.runtime.encoding``: the two
+cameras at once, and an encoder slower than a tick ages the features instead of delaying
+the tick). Anything unsafe raises
 :class:`SafetyStop`; the caller stops the arm under the jerk limits and exits non-zero.
 """
 
@@ -18,6 +21,7 @@ import numpy as np
 
 from civil.runtime.cameras import Camera
 from civil.runtime.controller import ArmController
+from civil.runtime.encoding import CameraEncoder, Encoded
 from civil.runtime.policy import ModelOutputError, PolicyRunner, StaticFeatures
 from civil.runtime.protocol import DriverMode, DriverStatus, JointState
 from civil.runtime.telemetry import Event, Telemetry, Tick
@@ -57,6 +61,9 @@ class LoopStats:
     steps: int = 0
     deadline_misses: int = 0
     tick_ms: list[float] = field(default_factory=list)  # observe .. target set, per tick
+    # Per tick: frame_age (the newest static frame), feature_age (the static frame the
+    # tick's features came from), policy, publish, frame_to_target (that frame's arrival
+    # to the target set); per encoded frame the tick used: encode_static, encode_ego.
     jitter_ms: list[float] = field(default_factory=list)  # |actual - scheduled| tick start
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
 
@@ -102,6 +109,15 @@ class PolicyLoop:
         self.t0 = time.monotonic()
         n = policy.meta.marker_dim // 6
         self._n_markers = n
+        self.encoders: tuple[CameraEncoder[StaticFeatures], CameraEncoder[np.ndarray]] = (
+            CameraEncoder(cameras["static"], policy.encode_static),
+            CameraEncoder(cameras["ego"], policy.encode_ego),
+        )
+
+    def close(self) -> None:
+        """Stop the encoder threads."""
+        for e in self.encoders:
+            e.close()
 
     # ------------------------------------------------------------ checks
 
@@ -184,6 +200,15 @@ class PolicyLoop:
 
     # ------------------------------------------------------------ the episode
 
+    @staticmethod
+    def _show(shown: dict[str, int], name: str, frames: dict) -> np.ndarray | None:
+        """The camera's frame for the telemetry, once per frame (None when already sent)."""
+        f = frames[name]
+        if f.seq == shown[name]:
+            return None
+        shown[name] = f.seq
+        return f.pixels
+
     def run_episode(self, episode: int) -> EpisodeOutcome:
         """One episode from the robot's reset: the controller starts as the reset left it
         (``app.reset_robot``: at rest, the gripper as the scenario set it)."""
@@ -196,11 +221,38 @@ class PolicyLoop:
         finally:
             self.controller.end_episode()
 
+    def _features(
+        self, now: float, first: bool
+    ) -> tuple[Encoded[StaticFeatures], Encoded[np.ndarray]]:
+        """Each camera's newest features; at an episode's first tick those of the frames
+        the tick observed (or newer), waited for. Features from a frame older than the
+        stale limit stop the arm, as stale frames do."""
+        out = []
+        try:
+            for name, enc in zip(("static", "ego"), self.encoders, strict=True):
+                got = (
+                    enc.wait_for(self._frame(name, now), self.config.ready_timeout_s)
+                    if first
+                    else enc.latest()
+                )
+                if got is None or now - got.frame.received > self.stale_s:
+                    age = (
+                        "none" if got is None else f"{(now - got.frame.received) * 1e3:.0f} ms old"
+                    )
+                    raise SafetyStop(
+                        "stale_camera",
+                        f"camera {name!r}: no features of a fresh frame ({age}, limit "
+                        f"{self.stale_s * 1e3:.0f} ms)",
+                    )
+                out.append(got)
+        except ModelOutputError as exc:
+            raise SafetyStop("model_nan", str(exc)) from None
+        return out[0], out[1]
+
     def _episode(self, episode: int) -> EpisodeOutcome:
         self.policy.reset()
-        last_seq = {"static": -1, "ego": -1}
-        static_f: StaticFeatures | None = None
-        ego_f: np.ndarray | None = None
+        used = {"static": float("-inf"), "ego": float("-inf")}  # arrival of the frames used
+        shown = {"static": -1, "ego": -1}  # the frames sent to the telemetry
         streak = 0
         start = time.monotonic()
         scheduled = start
@@ -216,20 +268,17 @@ class PolicyLoop:
             state = self._state(now)
             frames = {name: self._frame(name, now) for name in ("static", "ego")}
             t_obs = time.perf_counter()
-            # encode, once per new frame
-            new_static = frames["static"].seq != last_seq["static"]
-            new_ego = frames["ego"].seq != last_seq["ego"]
+            static_e, ego_e = self._features(now, first=steps == 0)
+            t_feat = time.perf_counter()
+            encoded = {}  # the encoders' times on the frames this tick uses first
+            for name, e in (("static", static_e), ("ego", ego_e)):
+                if e.frame.received != used[name]:
+                    used[name] = e.frame.received
+                    encoded[f"encode_{name}"] = e.encode_ms
             try:
-                if new_static or static_f is None:
-                    static_f = self.policy.encode_static(frames["static"].pixels)
-                    last_seq["static"] = frames["static"].seq
-                if new_ego or ego_f is None:
-                    ego_f = self.policy.encode_ego(frames["ego"].pixels)
-                    last_seq["ego"] = frames["ego"].seq
-                t_enc = time.perf_counter()
                 # policy
                 x = np.append(state.q, state.gripper_width).astype(np.float32)
-                self.policy.push(x, static_f, ego_f)
+                self.policy.push(x, static_e.features, ego_e.features)
                 action = self.policy.act()
             except ModelOutputError as exc:
                 raise SafetyStop("model_nan", str(exc)) from None
@@ -244,10 +293,12 @@ class PolicyLoop:
             self.stats.tick_ms.append(tick_ms)
             stages = {
                 "frame_age": (now - frames["static"].received) * 1e3,
-                "encode": (t_enc - t_obs) * 1e3,
-                "policy": (t_pol - t_enc) * 1e3,
+                "feature_age": (now - static_e.frame.received) * 1e3,
+                "policy": (t_pol - t_feat) * 1e3,
                 "publish": (t_pub - t_pol) * 1e3,
+                "frame_to_target": (time.monotonic() - static_e.frame.received) * 1e3,
             }
+            stages.update(encoded)
             for k, v in stages.items():
                 self.stats.add_stage(k, v)
             missed = time.monotonic() - scheduled > self.period
@@ -263,13 +314,13 @@ class PolicyLoop:
                     target=action[:7],
                     commanded=self.controller.velocity,
                     gripper_command=float(action[7]),
-                    markers_cam=static_f.markers.reshape(-1, 6)[:, :3]
+                    markers_cam=static_e.features.markers.reshape(-1, 6)[:, :3]
                     if self._n_markers
                     else np.zeros((0, 3)),
                     latency_ms=stages,
                     deadline_missed=missed,
-                    static_image=frames["static"].pixels if new_static else None,
-                    ego_image=frames["ego"].pixels if new_ego else None,
+                    static_image=self._show(shown, "static", frames),
+                    ego_image=self._show(shown, "ego", frames),
                     episode_tick=steps,
                 )
             )

@@ -1,11 +1,11 @@
-"""The exported policy in onnxruntime: causal encoders once per new frame, a ring buffer of
-k+1 steps of states and features, the policy once per tick."""
+"""The exported policy in onnxruntime: the causal encoders (once per new frame, on the
+loop's encoder threads), a ring buffer of k+1 steps of states and features, the policy
+once per tick."""
 
 from __future__ import annotations
 
 import logging
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,9 +39,9 @@ class PolicyRunner:
     thread count per session (1 leaves the other core to the controller and cameras on a
     2-core computer); ``settings`` gives every session setting instead.
 
-    :meth:`encode` runs the two encoders at once, the ego encoder on a worker thread
-    (onnxruntime releases the GIL while it computes), so that with one intra-op thread
-    each the two cameras' encoders use the two cores."""
+    :meth:`encode_static` and :meth:`encode_ego` may run at once on two threads (the
+    loop's encoder threads: onnxruntime releases the GIL while it computes), so that with
+    one intra-op thread each the two cameras' encoders use the two cores."""
 
     def __init__(
         self, model_dir: Path, threads: int = 1, settings: SessionSettings | None = None
@@ -52,7 +52,6 @@ class PolicyRunner:
         self._static_cam = self.meta.camera("static")
         self._ego_cam = self.meta.camera("ego")
         self._window: deque[tuple[np.ndarray, ...]] = deque(maxlen=self.meta.window)
-        self._worker: ThreadPoolExecutor | None = None
         log.info("model %s: %s", model_dir, self.meta.describe())
 
     @property
@@ -71,30 +70,6 @@ class PolicyRunner:
         (ego,) = self._sessions["ego_encoder"].run(None, {"image": img})
         _finite("ego encoder", ego)
         return ego[0]
-
-    def encode(
-        self, static_rgb: np.ndarray | None, ego_rgb: np.ndarray | None
-    ) -> tuple[StaticFeatures | None, np.ndarray | None]:
-        """Both cameras' features, computed concurrently when both frames are new (None:
-        that camera has no new frame, its result is None)."""
-        if static_rgb is None or ego_rgb is None:
-            return (
-                None if static_rgb is None else self.encode_static(static_rgb),
-                None if ego_rgb is None else self.encode_ego(ego_rgb),
-            )
-        if self._worker is None:
-            self._worker = ThreadPoolExecutor(1, thread_name_prefix="civil-ego-encoder")
-        ego = self._worker.submit(self.encode_ego, ego_rgb)
-        try:
-            static = self.encode_static(static_rgb)
-        finally:
-            ego_f = ego.result()  # never leave the worker running past a failure
-        return static, ego_f
-
-    def close(self) -> None:
-        if self._worker is not None:
-            self._worker.shutdown(wait=True)
-            self._worker = None
 
     def reset(self) -> None:
         self._window.clear()

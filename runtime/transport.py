@@ -171,5 +171,14 @@ class Latest(Generic[T]):
                 self._cond.wait(left)
             return self._latest
 
+    def wait_newer(self, after: float, timeout: float) -> T | None:
+        """The newest message once one arrived after local monotonic time ``after``,
+        waiting up to ``timeout`` s (None if none did)."""
+        with self._cond:
+            self._cond.wait_for(
+                lambda: self._latest is not None and self._received_at > after, timeout
+            )
+            return self._latest if self._latest is not None and self._received_at > after else None
+
     def close(self) -> None:
         self._sub.undeclare()

@@ -1,5 +1,5 @@
-"""PolicyRunner: the session settings it is given, the two encoders run at once, the
-variant it reports; on the shipped model in real onnxruntime."""
+"""PolicyRunner: the session settings it is given, the variant it reports; on the shipped
+model in real onnxruntime."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from civil.runtime.app import SHIPPED_MODEL
 from civil.runtime.model_dir import SessionSettings
-from civil.runtime.policy import ModelOutputError, PolicyRunner
+from civil.runtime.policy import PolicyRunner
 
 
 def _frames(seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -17,22 +17,6 @@ def _frames(seed: int) -> tuple[np.ndarray, np.ndarray]:
         rng.integers(0, 256, (200, 200, 3), dtype=np.uint8),
         rng.integers(0, 256, (84, 84, 3), dtype=np.uint8),
     )
-
-
-def test_concurrent_encoding_gives_what_one_after_the_other_gives() -> None:
-    runner = PolicyRunner(SHIPPED_MODEL)
-    try:
-        for seed in range(3):
-            static, ego = _frames(seed)
-            s, e = runner.encode(static, ego)
-            s1, e1 = runner.encode_static(static), runner.encode_ego(ego)
-            np.testing.assert_array_equal(s.explicit, s1.explicit)
-            np.testing.assert_array_equal(s.implicit, s1.implicit)
-            np.testing.assert_array_equal(e, e1)
-        only_ego = runner.encode(None, ego)
-        assert only_ego[0] is None and np.array_equal(only_ego[1], e1)
-    finally:
-        runner.close()
 
 
 @pytest.mark.parametrize(
@@ -51,10 +35,8 @@ def test_every_session_setting_runs_the_same_model(settings: SessionSettings) ->
     actions = []
     for s in (SessionSettings(), settings):
         runner = PolicyRunner(SHIPPED_MODEL, settings=s)
-        sf, ef = runner.encode(static, ego)
-        runner.push(state, sf, ef)
+        runner.push(state, runner.encode_static(static), runner.encode_ego(ego))
         actions.append(runner.act())
-        runner.close()
     np.testing.assert_allclose(actions[0], actions[1], atol=1e-4)
 
 
@@ -75,16 +57,3 @@ def test_the_shipped_model_reports_float32() -> None:
     runner = PolicyRunner(SHIPPED_MODEL)
     assert runner.precision == "float32" and runner.meta.calibration is None
     assert runner.meta.describe().endswith("float32 encoders")
-
-
-def test_a_failing_encoder_in_the_worker_is_raised_by_encode() -> None:
-    runner = PolicyRunner(SHIPPED_MODEL)
-
-    def nan(rgb: np.ndarray) -> np.ndarray:
-        raise ModelOutputError("ego encoder returned NaN or inf")
-
-    runner.encode_ego = nan  # the worker's failure, not a mock of onnxruntime
-    static, ego = _frames(0)
-    with pytest.raises(ModelOutputError, match="ego encoder"):
-        runner.encode(static, ego)
-    runner.close()

@@ -100,6 +100,12 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
     assert s["episodes"] == 1 and s["steps"] > 5 and s["stopped_by"] is None
     assert s["model_precision"] == "float32" and s["model_calibration"] is None
     assert s["policy_tick_ms_p99"] < 100.0  # well inside the 100 ms policy period
+    # The encoders ran on their threads as frames arrived: their time is apart from the
+    # tick's, and the frame the features came from is at most a frame period older than the
+    # newest one (cameras at 10 Hz).
+    assert 0 < s["encode_static_ms_p50"] < 100 and 0 < s["encode_ego_ms_p50"] < 100, s
+    assert s["feature_age_ms_p50"] - s["frame_age_ms_p50"] < 100, s
+    assert s["frame_to_target_ms_p50"] >= s["feature_age_ms_p50"], s
     # Every command reached the driver (reliable, congestion control block), none lost.
     drv = s["driver"]
     assert s["commands_sent"] > 250 and s["command_put_errors"] == 0, s
@@ -121,7 +127,9 @@ def test_shipped_model_drives_the_simulator_through_an_episode(tmp_path: Path) -
         "/robot/dq/target",
         "/robot/dq/smoothed",
         "/robot/gripper/width_m",
-        "/latency/encode",
+        "/latency/encode_static",
+        "/latency/encode_ego",
+        "/latency/feature_age",
         "/latency/deadline_miss",
         "/events",
         "/world/robot",
