@@ -1,8 +1,15 @@
 """The runtime under load: policy-tick latency per stage, loop jitter, deadline misses and
 resident memory over a long run at the default rates, for the shipped model and a
-paper-size (ResNet-18) model; and onnxruntime against torch eager for the same models.
+paper-size (ResNet-18) model, each with float32 encoders and with int8 ones (calibrated
+on a dataset's frames, as ``civil-export --int8`` does); and onnxruntime against torch
+eager for the same models.
 
-    python bench/bench_runtime.py [--minutes 10] [--json]
+    python bench/bench_runtime.py [--minutes 10] [--models NAME ...] [--calibrate DATA] [--json]
+
+The encoders run on their own threads as frames arrive (``civil.runtime.encoding``): the
+tick is observe .. target set on the newest features; ``encode_static`` / ``encode_ego``
+are each encoder's time per frame, ``feature_age`` how old the static frame the tick's
+features came from is, and ``frame_to_target`` that frame's arrival to the target set.
 
 Each model runs ``civil-run --robot sim`` (a real simulated driver over Zenoh, cameras at
 10 Hz, the policy at the model's 10 Hz, Ruckig at 250 Hz) for back-to-back episodes until
@@ -25,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from civil.export.onnx_export import _graphs, export, specs
+from civil.export.onnx_export import _graphs, export, quantise_model_dir, specs
 from civil.runtime.app import SHIPPED_MODEL
 from civil.runtime.policy import PolicyRunner
 from civil.trainer.checkpoint import load_checkpoint, save_checkpoint
@@ -33,6 +40,9 @@ from civil.trainer.config import preset
 from civil.trainer.model import CivilModel
 
 K = [[180.0, 0, 100], [0, 180.0, 100], [0, 0, 1]]
+# A pick dataset of the reproduction (its frames calibrate the int8 encoders).
+DEFAULT_DATA = Path.home() / "civil-runs/r34/pick/seed0-data.hdf5"
+MODELS = ("shipped float32", "shipped int8", "paper float32", "paper int8")
 
 
 def preset_model(work: Path, name: str) -> tuple[Path, Path]:
@@ -161,22 +171,43 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--minutes", type=float, default=10.0, help="of civil-run per model")
+    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS))
+    p.add_argument(
+        "--calibrate",
+        type=Path,
+        default=DEFAULT_DATA,
+        help="the dataset (HDF5) whose frames calibrate the int8 encoders",
+    )
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    if any(m.endswith("int8") for m in args.models) and not args.calibrate.is_file():
+        p.error(f"--calibrate: no dataset at {args.calibrate} (civil-collect writes one)")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        fast_ckpt, fast_dir = preset_model(Path(tmp), "fast")
-        paper_ckpt, paper_dir = preset_model(Path(tmp), "paper")
-        # The long run uses the shipped (trained) model; the engine comparison the same
-        # architecture untrained, for which both engines have the weights.
-        for name, model, ckpt, engine_dir in (
-            ("shipped (small CNN)", SHIPPED_MODEL, fast_ckpt, fast_dir),
-            ("paper size (ResNet-18)", paper_dir, paper_ckpt, paper_dir),
-        ):
+        work = Path(tmp)
+        fast_ckpt, fast_dir = preset_model(work, "fast")
+        paper_ckpt, paper_dir = preset_model(work, "paper")
+        # The shipped model is the trained one, its int8 variant held to the export's
+        # parity check; the paper-size model is untrained (latency does not depend on the
+        # weights), so its int8 variant's parity is not checked. The engine comparison
+        # runs the architecture untrained, for which both engines have the weights.
+        dirs = {
+            "shipped float32": (SHIPPED_MODEL, fast_ckpt),
+            "paper float32": (paper_dir, paper_ckpt),
+        }
+        if "shipped int8" in args.models:
+            quantise_model_dir(SHIPPED_MODEL, work / "shipped-int8", args.calibrate)
+            dirs["shipped int8"] = (work / "shipped-int8", fast_ckpt)
+        if "paper int8" in args.models:
+            quantise_model_dir(paper_dir, work / "paper-int8", args.calibrate, tolerance=1e9)
+            dirs["paper int8"] = (work / "paper-int8", paper_ckpt)
+        for name in args.models:
+            model, ckpt = dirs[name]
             r = run_model(model, args.minutes * 60)
             r["runtime_rss_mib"] = runtime_rss_mib(model)
-            r.update(engines(engine_dir, ckpt))
+            r.update(engines(model if "paper" in name or "int8" in name else fast_dir, ckpt))
+            r["onnxruntime_speedup"] = r["torch eager_tick_ms_p50"] / r["onnxruntime_tick_ms_p50"]
             results[name] = r
     keys = [
         "episodes",
@@ -186,8 +217,15 @@ def main() -> None:
         "stopped_by",
         "policy_tick_ms_p50",
         "policy_tick_ms_p99",
-        "encode_ms_p50",
-        "encode_ms_p99",
+        "model_precision",
+        "encode_static_ms_p50",
+        "encode_static_ms_p99",
+        "encode_ego_ms_p50",
+        "encode_ego_ms_p99",
+        "feature_age_ms_p50",
+        "feature_age_ms_p99",
+        "frame_to_target_ms_p50",
+        "frame_to_target_ms_p99",
         "policy_ms_p50",
         "policy_ms_p99",
         "publish_ms_p50",
@@ -209,19 +247,20 @@ def main() -> None:
         "onnxruntime_tick_ms_p99",
         "torch eager_tick_ms_p50",
         "torch eager_tick_ms_p99",
+        "onnxruntime_speedup",
     ]
     names = list(results)
-    print(f"{'metric':<28}" + "".join(f"{n:>26}" for n in names))
+    print(f"{'metric':<28}" + "".join(f"{n:>20}" for n in names))
     for k in keys:
         row = ""
         for n in names:
             v = results[n].get(k)
             row += (
-                f"{'-':>26}"
+                f"{'-':>20}"
                 if v is None
-                else f"{v:>26.2f}"
+                else f"{v:>20.2f}"
                 if isinstance(v, float)
-                else f"{v!s:>26}"
+                else f"{v!s:>20}"
             )
         print(f"{k:<28}{row}")
     if args.json:
