@@ -75,6 +75,8 @@ _RETIRED_MODEL = {
     "marker_tokens": False,
     "readout": "mean",
     "select_mixture": None,  # True (the gate's one way) or False without the gate
+    # the policy's static implicit token left out of training windows (35th round; 0: never)
+    "static_token_dropout": 0.0,
 }
 _RETIRED_TRAIN = {
     "causal_loss": "mse",
@@ -85,7 +87,7 @@ _RETIRED_TRAIN = {
     "causal_policy_epochs": 0,
 }
 # Where a retired setting's code is kept, where not under research-r30.
-_RETIRED_TAG = {"causal_policy_epochs": "research-r34"}
+_RETIRED_TAG = {"causal_policy_epochs": "research-r34", "static_token_dropout": "research-r35"}
 
 
 class RetiredSettingError(ValueError):

@@ -179,6 +179,7 @@ def test_an_old_config_with_the_kept_settings_loads() -> None:
         ("train", "phase2_policy_weight", 0.5),
         ("train", "route_by_label", True),
         ("train", "causal_policy_epochs", 20),
+        ("model", "static_token_dropout", 0.5),
     ],
 )
 def test_an_old_config_with_a_retired_option_is_refused_by_name(
@@ -197,6 +198,15 @@ def test_a_config_of_the_round_that_had_phase_3_loads_where_it_was_off() -> None
     assert TrainConfig.from_dict({**d, "causal_policy_epochs": 0}) == preset("fast", "civil")
     with pytest.raises(RetiredSettingError, match="tag research-r34"):
         TrainConfig.from_dict({**d, "causal_policy_epochs": 20})
+
+
+def test_a_config_of_the_round_that_had_static_token_dropout_loads_where_it_was_off() -> None:
+    d = preset("fast", "civil").to_dict()
+    d["model"] = {**d["model"], "static_token_dropout": 0.0}
+    assert TrainConfig.from_dict(d) == preset("fast", "civil")
+    d["model"]["static_token_dropout"] = 0.5
+    with pytest.raises(RetiredSettingError, match="tag research-r35"):
+        TrainConfig.from_dict(d)
 
 
 def test_the_blend_gate_of_an_old_config_is_refused() -> None:
