@@ -40,6 +40,15 @@ from civil.runtime.cli import add_run_arguments, exit_status, run_command
 FAILING_STOPS = ("joint_limit",)
 
 
+_TIMING = (
+    "policy_tick_ms_p50",
+    "policy_tick_ms_p99",
+    "deadline_misses",
+    "frame_to_target_ms_p50",
+    "frame_to_target_ms_p99",
+)
+
+
 def plot(summary: Summary, path: Path, title: str) -> None:
     """A bar chart of success rates (drawn with OpenCV: the runtime carries no plotting library)."""
     s = summary.as_json()
@@ -176,8 +185,11 @@ def main(argv: list[str] | None = None) -> int:
                         "stopped_by",
                         "retried",
                         "retried_by",
+                        "model_precision",
                     )
                 }
+                # How the runtime kept up while it ran (absent where no tick ran).
+                | {k: s.get(k) for k in _TIMING}
                 | {
                     "per_episode": [
                         {

@@ -42,6 +42,10 @@ def test_eval_reports_each_episode_where_its_target_stood(tmp_path: Path) -> Non
     assert s["successes"] == sum(e["success"] for e in eps)
     assert s["seen_episodes"] == sum(e["seen"] for e in eps)
     assert s["seen_episodes"] + s["unseen_episodes"] == 2
+    # Which variant ran, and how the runtime kept up.
+    assert s["model_precision"] == "float32"
+    assert isinstance(s["deadline_misses"], int) and s["policy_tick_ms_p50"] > 0
+    assert s["frame_to_target_ms_p50"] > 0
     img = cv2.imread(str(plot))
     assert img is not None and img.shape == (320, 480, 3)
 
