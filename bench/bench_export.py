@@ -1,6 +1,7 @@
 """Latency of the exported models: torch eager against onnxruntime float32 and int8
 (calibrated), onnxruntime's session settings side by side, and one policy tick through
-the runtime's own PolicyRunner with the two encoders in turn or at once. One run.
+the runtime's own PolicyRunner with the two encoders in turn or at once, and where each
+encoder's time goes by operator (onnxruntime's profiler). One run.
 
     python bench/bench_export.py [--runs 50] [--presets fast,paper] [--calibrate DATA] [--json]
 
@@ -15,16 +16,20 @@ Session settings, one changed at a time from the runtime's default (1 intra-op t
 all graph optimisations, CPU memory arena on, sequential execution): 2 threads, basic /
 extended / no optimisation, no arena, parallel execution. The tick: both encoders and the
 policy through ``PolicyRunner`` with 1 and 2 threads, the encoders one after the other
-(``encode_static`` then ``encode_ego``, what the loop does today) or at once
-(``encode``: the ego encoder on a second thread).
+(``encode_static`` then ``encode_ego``) or at once (the ego encoder on a second thread,
+as the runtime's encoder threads run them). The operators: each encoder's kernel time per
+call by operator type, float32 and int8 (the resizing and the uint8 normalisation are
+inside the graph; their share says what moving them to OpenCV could gain).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +56,7 @@ META = {
     "method": "civil",
     "history": 4,
 }
-DEFAULT_DATA = Path.home() / "civil-runs/data/pick/seed0-data.hdf5"
+DEFAULT_DATA = Path.home() / "civil-runs/r34/pick/seed0-data.hdf5"
 SETTINGS = {
     "default (1 thread, all, arena, sequential)": SessionSettings(),
     "2 threads": SessionSettings(intra_op_threads=2),
@@ -145,6 +150,11 @@ def bench_preset(name: str, runs: int, data: Path, work: Path) -> dict[str, dict
         "engines": engines,
         "settings": settings_rows,
         "tick": bench_tick(dirs, runs),
+        "operators": {
+            f"{role} {prec}": op_shares(dirs[prec] / FILES[role], runs)
+            for role in ("static_encoder", "ego_encoder")
+            for prec in ("float32", "int8")
+        },
         "int8_report": q.int8,
     }
 
@@ -155,19 +165,20 @@ def bench_tick(dirs: dict[str, Path], runs: int) -> dict[str, dict[str, float]]:
     static = rng.integers(0, 256, (200, 200, 3), dtype=np.uint8)
     ego = rng.integers(0, 256, (84, 84, 3), dtype=np.uint8)
     state = np.zeros(8, np.float32)
-    runners, fns = [], {}
+    fns = {}
+    worker = ThreadPoolExecutor(1)  # the ego camera's encoder thread
     for prec, d in dirs.items():
         for threads in (1, 2):
             r = PolicyRunner(d, settings=SessionSettings(intra_op_threads=threads))
-            runners.append(r)
 
             def in_turn(r=r) -> None:
                 r.push(state, r.encode_static(static), r.encode_ego(ego))
                 r.act()
 
             def at_once(r=r) -> None:
-                s, e = r.encode(static, ego)
-                r.push(state, s, e)
+                e = worker.submit(r.encode_ego, ego)
+                s = r.encode_static(static)
+                r.push(state, s, e.result())
                 r.act()
 
             fns[f"{prec} / {threads} thread(s) / encoders in turn"] = in_turn
@@ -175,8 +186,34 @@ def bench_tick(dirs: dict[str, Path], runs: int) -> dict[str, dict[str, float]]:
     try:
         return _interleaved(fns, runs)
     finally:
-        for r in runners:
-            r.close()
+        worker.shutdown()
+
+
+def op_shares(path: Path, runs: int) -> dict[str, float]:
+    """An encoder's kernel time per call by operator type (ms), default session settings,
+    from onnxruntime's profiler; "total" is their sum."""
+    import onnxruntime as ort  # noqa: PLC0415
+
+    opts = SessionSettings().options()
+    opts.enable_profiling = True
+    with tempfile.TemporaryDirectory() as tmp:
+        opts.profile_file_prefix = str(Path(tmp) / "profile")
+        sess = ort.InferenceSession(
+            str(path), sess_options=opts, providers=["CPUExecutionProvider"]
+        )
+        spec = sess.get_inputs()[0]
+        shape = [d if isinstance(d, int) else 1 for d in spec.shape]
+        x = np.random.default_rng(2).integers(0, 256, shape, dtype=np.uint8)
+        for _ in range(runs):
+            sess.run(None, {spec.name: x})
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    per_op: collections.Counter[str] = collections.Counter()
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            per_op[e["args"]["op_name"]] += e["dur"] / 1e3 / runs
+    out = dict(per_op.most_common())
+    out["total"] = sum(per_op.values())
+    return out
 
 
 def _table(title: str, rows: dict[str, dict[str, float]], name: str) -> None:
@@ -206,6 +243,11 @@ def main() -> None:
         _table("engines (default session settings)", res["engines"], name)
         _table("onnxruntime session settings", res["settings"], name)
         _table("one tick through PolicyRunner (2 new frames + policy)", res["tick"], name)
+        print("\nencoder time by operator (ms per call; share of the total)")
+        for graph, ops in res["operators"].items():
+            total = ops["total"]
+            top = [f"{k} {v:.2f} ({v / total:.0%})" for k, v in ops.items() if k != "total"][:6]
+            print(f"{name:<7}{graph:<24} total {total:.2f}: " + ", ".join(top))
     if args.json:
         print(json.dumps({"runs": args.runs, "calibrate": str(args.calibrate), "results": out}))
 
