@@ -114,6 +114,8 @@ def rollout(env: SimEnv, runner: PolicyRunner, seed: int, true_explicit: bool = 
         "closed_at": classify(close_xy, red, green, ball),
         "close_to_red_m": _dist(close_xy, red),
         "close_to_green_m": _dist(close_xy, green),
+        "red_xy": red.tolist(),
+        "close_xy": None if close_xy is None else close_xy.tolist(),
         "marker_error_m": float(np.median(errors)) if errors else float("nan"),
     }
 
@@ -163,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         env.close()
     if args.json:
-        print(json.dumps({k: v["summary"] for k, v in results.items()}))
+        print(json.dumps(results))  # per model: the summary and every episode
         return 0
     cols = [
         "success_rate",

@@ -7,7 +7,9 @@ For the training demonstrations, the validation demonstrations and the play epis
 show), it reports the error of the explicit features' positions against the marker
 readings (median and 90th percentile, mm, camera frame) from the phase-1 encoders f_psi on
 masked images and from the causal encoders c_lambda on unmasked ones (what the robot
-runs), and L_causal, the normalised MSE between the two encoders' features. It also gives, per
+runs), and L_causal, the normalised MSE between the two encoders' features, with per
+feature group (explicit, static implicit, ego) the share of f_psi's spread over the frames
+that c_lambda reproduces (its R^2 against f_psi). It also gives, per
 split, the R^2 of f_psi's explicit positions against the readings (x y z of each marker,
 camera frame): 1 is exact, 0 no better than the training mean.
 
@@ -36,6 +38,8 @@ from civil.trainer.checkpoint import load_checkpoint
 from civil.trainer.data import Frames, episode_frames, load_frames
 from civil.trainer.images import frame_images
 from civil.trainer.model import Encoders
+
+GROUPS = ("explicit", "implicit", "ego")  # the encoders' outputs, in order
 
 
 def features(
@@ -120,6 +124,12 @@ def main(argv: list[str] | None = None) -> int:
             row["l_causal"] = float(
                 sum(torch.mean((a - b) ** 2) for a, b in zip(phase1, causal, strict=True)) / 3
             )
+            # Per feature group, how much of f_psi's spread over these frames c_lambda
+            # reproduces (1: all, 0: no better than f_psi's mean over them).
+            for group, a, b in zip(GROUPS, phase1, causal, strict=True):
+                var = float(a.var(dim=0).sum())
+                err = float(((a - b) ** 2).mean(dim=0).sum())
+                row[f"c_lambda_r2_{group}"] = 1 - err / var if var > 0 else float("nan")
         row["f_psi_r2_xyz"] = position_r2(phase1[0], markers, model)
         for enc_name, feats in runs:
             err = position_error_mm(feats[0], markers, model)
@@ -130,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"checkpoint": str(args.checkpoint), "splits": rows}))
         return 0
     cols = ["frames", *(f"{e}_{s}_mm" for e in ("f_psi", "c_lambda") for s in ("median", "p90"))]
-    cols.append("l_causal")
+    cols += ["l_causal", *(f"c_lambda_r2_{g}" for g in GROUPS)]
     print("| frames of | " + " | ".join(cols) + " |")
     print("|---|" + "---:|" * len(cols))
     for name, r in rows.items():

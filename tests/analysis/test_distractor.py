@@ -30,8 +30,11 @@ def test_closing_is_put_on_the_nearest_spot_within_reach() -> None:
 def test_probe_runs_the_shipped_model_and_summarises(capsys) -> None:
     model = ROOT / "runtime" / "models" / "pick"
     assert distractor.main([str(model), "--episodes", "3", "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)[str(model)]
-    assert summary["episodes"] == 3
+    result = json.loads(capsys.readouterr().out)[str(model)]
+    summary, episodes = result["summary"], result["episodes"]
+    assert summary["episodes"] == 3 and len(episodes) == 3
+    for e in episodes:  # where it closed, beside where the block stood
+        assert len(e["red_xy"]) == 2 and (e["close_xy"] is None or len(e["close_xy"]) == 2)
     assert sum(summary[f"closed_{k}"] for k in distractor.OUTCOMES) == pytest.approx(1.0)
     # The shipped model's explicit features place the block within a few centimetres in
     # most episodes (the current model: 9 mm median on these three, all of them successes).
