@@ -77,6 +77,8 @@ _RETIRED_MODEL = {
     "select_mixture": None,  # True (the gate's one way) or False without the gate
     # the policy's static implicit token left out of training windows (35th round; 0: never)
     "static_token_dropout": 0.0,
+    # the policy without positions in the table's plane (35th round; True: with them)
+    "absolute_inputs": True,
 }
 _RETIRED_TRAIN = {
     "causal_loss": "mse",
@@ -87,7 +89,11 @@ _RETIRED_TRAIN = {
     "causal_policy_epochs": 0,
 }
 # Where a retired setting's code is kept, where not under research-r30.
-_RETIRED_TAG = {"causal_policy_epochs": "research-r34", "static_token_dropout": "research-r35"}
+_RETIRED_TAG = {
+    "causal_policy_epochs": "research-r34",
+    "static_token_dropout": "research-r35",
+    "absolute_inputs": "research-r35",
+}
 
 
 class RetiredSettingError(ValueError):

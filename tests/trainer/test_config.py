@@ -180,6 +180,7 @@ def test_an_old_config_with_the_kept_settings_loads() -> None:
         ("train", "route_by_label", True),
         ("train", "causal_policy_epochs", 20),
         ("model", "static_token_dropout", 0.5),
+        ("model", "absolute_inputs", False),
     ],
 )
 def test_an_old_config_with_a_retired_option_is_refused_by_name(
