@@ -275,6 +275,9 @@ class PolicyLoop:
                 if e.frame.received != used[name]:
                     used[name] = e.frame.received
                     encoded[f"encode_{name}"] = e.encode_ms
+                    # the frame's arrival to its features ready: waiting for the thread,
+                    # then the encoder
+                    encoded[f"ready_{name}"] = (e.ready - e.frame.received) * 1e3
             try:
                 # policy
                 x = np.append(state.q, state.gripper_width).astype(np.float32)
