@@ -76,12 +76,10 @@ def test_the_runtime_loads_the_int8_model_and_reports_it(
     float_runner = PolicyRunner(SHIPPED_MODEL)
     actions = []
     for r in (runner, float_runner):
-        s, e = r.encode(static, ego)
-        r.push(state, s, e)
+        r.push(state, r.encode_static(static), r.encode_ego(ego))
         actions.append(r.act())
     assert np.all(np.isfinite(actions[0]))
     assert np.max(np.abs(actions[0][:7] - actions[1][:7])) <= INT8_ACTION_TOLERANCE_RAD_S
-    runner.close()
 
 
 def _spoilt_copy(src: Path, dst: Path, how: str) -> Path:
