@@ -192,21 +192,25 @@ def main() -> None:
         # parity check; the paper-size model is untrained (latency does not depend on the
         # weights), so its int8 variant's parity is not checked. The engine comparison
         # runs the architecture untrained, for which both engines have the weights.
+        # Per model: the directory civil-run runs, and the directory and checkpoint the
+        # engine comparison runs (the shipped float model has no checkpoint: its untrained
+        # architecture stands in; the int8 variants run their own int8 encoders against
+        # the float torch graphs).
         dirs = {
-            "shipped float32": (SHIPPED_MODEL, fast_ckpt),
-            "paper float32": (paper_dir, paper_ckpt),
+            "shipped float32": (SHIPPED_MODEL, fast_dir, fast_ckpt),
+            "paper float32": (paper_dir, paper_dir, paper_ckpt),
         }
         if "shipped int8" in args.models:
             quantise_model_dir(SHIPPED_MODEL, work / "shipped-int8", args.calibrate)
-            dirs["shipped int8"] = (work / "shipped-int8", fast_ckpt)
+            dirs["shipped int8"] = (work / "shipped-int8", work / "shipped-int8", fast_ckpt)
         if "paper int8" in args.models:
             quantise_model_dir(paper_dir, work / "paper-int8", args.calibrate, tolerance=1e9)
-            dirs["paper int8"] = (work / "paper-int8", paper_ckpt)
+            dirs["paper int8"] = (work / "paper-int8", work / "paper-int8", paper_ckpt)
         for name in args.models:
-            model, ckpt = dirs[name]
+            model, engine_dir, ckpt = dirs[name]
             r = run_model(model, args.minutes * 60)
             r["runtime_rss_mib"] = runtime_rss_mib(model)
-            r.update(engines(model if "paper" in name or "int8" in name else fast_dir, ckpt))
+            r.update(engines(engine_dir, ckpt))
             r["onnxruntime_speedup"] = r["torch eager_tick_ms_p50"] / r["onnxruntime_tick_ms_p50"]
             results[name] = r
     keys = [
@@ -222,6 +226,10 @@ def main() -> None:
         "encode_static_ms_p99",
         "encode_ego_ms_p50",
         "encode_ego_ms_p99",
+        "ready_static_ms_p50",
+        "ready_static_ms_p99",
+        "ready_ego_ms_p50",
+        "ready_ego_ms_p99",
         "feature_age_ms_p50",
         "feature_age_ms_p99",
         "frame_to_target_ms_p50",

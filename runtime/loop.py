@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from civil.runtime.cameras import Camera
+from civil.runtime.cameras import Camera, Frame
 from civil.runtime.controller import ArmController
 from civil.runtime.encoding import CameraEncoder, Encoded
 from civil.runtime.policy import ModelOutputError, PolicyRunner, StaticFeatures
@@ -201,7 +201,7 @@ class PolicyLoop:
     # ------------------------------------------------------------ the episode
 
     @staticmethod
-    def _show(shown: dict[str, int], name: str, frames: dict) -> np.ndarray | None:
+    def _show(shown: dict[str, int], name: str, frames: dict[str, Frame]) -> np.ndarray | None:
         """The camera's frame for the telemetry, once per frame (None when already sent)."""
         f = frames[name]
         if f.seq == shown[name]:
@@ -222,18 +222,18 @@ class PolicyLoop:
             self.controller.end_episode()
 
     def _features(
-        self, now: float, first: bool
+        self, now: float, wait_for: dict[str, Frame] | None
     ) -> tuple[Encoded[StaticFeatures], Encoded[np.ndarray]]:
-        """Each camera's newest features; at an episode's first tick those of the frames
-        the tick observed (or newer), waited for. Features from a frame older than the
-        stale limit stop the arm, as stale frames do."""
+        """Each camera's newest features; with ``wait_for`` (an episode's first tick: the
+        frames it observed) those of these frames or newer, waited for. Features from a
+        frame older than the stale limit stop the arm, as stale frames do."""
         out = []
         try:
             for name, enc in zip(("static", "ego"), self.encoders, strict=True):
                 got = (
-                    enc.wait_for(self._frame(name, now), self.config.ready_timeout_s)
-                    if first
-                    else enc.latest()
+                    enc.latest()
+                    if wait_for is None
+                    else enc.wait_for(wait_for[name], self.config.ready_timeout_s)
                 )
                 if got is None or now - got.frame.received > self.stale_s:
                     age = (
@@ -268,7 +268,7 @@ class PolicyLoop:
             state = self._state(now)
             frames = {name: self._frame(name, now) for name in ("static", "ego")}
             t_obs = time.perf_counter()
-            static_e, ego_e = self._features(now, first=steps == 0)
+            static_e, ego_e = self._features(now, frames if steps == 0 else None)
             t_feat = time.perf_counter()
             encoded = {}  # the encoders' times on the frames this tick uses first
             for name, e in (("static", static_e), ("ego", ego_e)):
