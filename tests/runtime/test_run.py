@@ -50,16 +50,27 @@ def civil_run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return run_module("civil.runtime.cli", *args, timeout=timeout)
 
 
+# The safety stops a loaded 2-core machine can cause by itself, another stop than the one a
+# test is about: the runtime's controller thread kept past the ttl (the telemetry thread's
+# Python holds the GIL for much of each tick; once 130 ms), or the driver's process kept
+# from taking the commands in time (its watchdog's stop; once, in a CI run, two steps into
+# an episode).
+DEADLINE_STOPS = ("command_gap", "driver_watchdog")
+
+
+def stopped_by_a_deadline(output: str) -> bool:
+    """Whether civil-run's output says one of :data:`DEADLINE_STOPS` stopped the arm."""
+    return any(f"arm stopped ({reason})" in output for reason in DEADLINE_STOPS)
+
+
 def civil_run_past_command_gaps(
     *args: str, attempts: int = 3, timeout: float = 240
 ) -> subprocess.CompletedProcess:
-    """civil-run, run again (up to ``attempts`` runs) while a command gap stopped it: on 2
-    cores the controller thread can be kept past the ttl (the telemetry thread's Python
-    holds the GIL for much of each tick; once 130 ms), another safety stop than the one a
-    test is about. The last run is returned, a command gap's included."""
+    """civil-run, run again (up to ``attempts`` runs) while one of :data:`DEADLINE_STOPS`
+    stopped it. The last run is returned, such a stop's included."""
     for _ in range(attempts):
         r = civil_run(*args, timeout=timeout)
-        if r.returncode != 1 or "arm stopped (command_gap)" not in r.stderr:
+        if r.returncode != 1 or not stopped_by_a_deadline(r.stderr):
             break
     return r
 
@@ -211,14 +222,13 @@ def _assert_stopped_within_limits(w: Watch, period: float = 1.0 / 250.0) -> None
 
 
 def _watched_run(d: DriverProcess, settings: RunSettings, attempts: int = 3):
-    """Run with a fresh Watch; a run the loaded machine stopped with a command gap (the
-    controller thread went unscheduled past the ttl: another safety stop, not the one a
-    test is about, seen once in a CI run on 2 cores) is run again, up to `attempts`."""
+    """Run with a fresh Watch; a run the loaded machine stopped by itself (one of
+    :data:`DEADLINE_STOPS`) is run again, up to `attempts`."""
     for _ in range(attempts):
         w = Watch(d)
         summary = run(settings)
         time.sleep(0.5)
-        if summary.stopped_by != "command_gap":
+        if summary.stopped_by not in DEADLINE_STOPS:
             return summary, w
         _assert_stopped_within_limits(w)  # that stop too is under the limits
         w.close()
@@ -476,9 +486,9 @@ def _sigterm_after_the_viewer_went_away(tmp_path: Path) -> tuple[int, str, float
 def test_sigterm_ends_a_run_whose_viewer_went_away_within_a_second(tmp_path: Path) -> None:
     """``--rerun spawn``, the viewer (Rerun's gRPC server, no window) killed after the first
     episode: the run goes on, and SIGTERM ends it, arm stopped, within a second."""
-    for _ in range(3):  # a run a command gap ended first (see above) is run again
+    for _ in range(3):  # a run a deadline stop ended first (see above) is run again
         code, rest, elapsed = _sigterm_after_the_viewer_went_away(tmp_path)
-        if "arm stopped (command_gap)" not in rest or "stopped by signal" in rest:
+        if not stopped_by_a_deadline(rest) or "stopped by signal" in rest:
             break
     assert code == 1 and "stopped by signal" in rest, rest[-2000:]
     assert elapsed < 1.0, (elapsed, rest[-2000:])
