@@ -7,13 +7,13 @@ meshes; the view's background is white and its grid fainter than 215) inside the
 the top of the blueprint's middle column (runtime/telemetry.py ``_send_blueprint``). With
 the meshes it was 12-13 %; with the meshes missing (panda.urdf's ``package://`` paths
 unresolved) the view is an empty grid, 0.3 %, and a view still waiting for its transforms
-0.0 %. One render: each took 1-2.5 minutes on 2 cores under load.
+0.0 %. One render took 36 s on an idle 2-core machine, 56-89 s beside two trainings; the
+render script is bounded at 240 s (then it exits 2 and the test fails, never hangs).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -34,22 +34,16 @@ pytestmark = [
     pytest.mark.skipif(
         CHROMIUM is None, reason="Chromium is not installed (apt-get install chromium)"
     ),
-    # Here one render took 56-89 s beside two trainings, yet in a CI rehearsal on an idle
-    # 2-core machine the Rerun server ran at a full core for over 3.5 minutes (load 66):
-    # run it on request until that is understood.
-    pytest.mark.skipif(
-        os.environ.get("CIVIL_BROWSER_TESTS") != "1",
-        reason="the browser render can take minutes on 2 cores: set CIVIL_BROWSER_TESTS=1",
-    ),
 ]
 
 
 def render(rrd: Path, png: Path, *extra: str) -> tuple[int, dict]:
+    cmd = [sys.executable, str(SCRIPT), str(rrd), "--out", str(png), "--json"]
     proc = subprocess.run(
-        [sys.executable, str(SCRIPT), str(rrd), "--out", str(png), "--json", *extra],
+        [*cmd, "--timeout", "240", *extra],
         capture_output=True,
         text=True,
-        timeout=660,
+        timeout=300,
     )
     assert proc.returncode in (0, 1), proc.stderr  # 2: it could not render at all
     return proc.returncode, json.loads(proc.stdout.splitlines()[-1])
