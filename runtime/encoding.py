@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
@@ -24,6 +25,8 @@ T = TypeVar("T")
 
 # How long an encoder thread waits for a frame before it looks at its stop flag again.
 _POLL_S = 0.1
+# The ready interval is the median of this many intervals between successive features.
+_INTERVALS = 15
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,7 @@ class CameraEncoder(Generic[T]):
         self._error: BaseException | None = None
         self._stop = threading.Event()
         self.encoded = 0
+        self._intervals: deque[float] = deque(maxlen=_INTERVALS)
         self._thread = threading.Thread(
             target=self._run, name=f"civil-encode-{camera.name}", daemon=True
         )
@@ -71,6 +75,8 @@ class CameraEncoder(Generic[T]):
                 return
             done = Encoded(frame, features, (time.perf_counter() - t0) * 1e3, time.monotonic())
             with self._cond:
+                if self._latest is not None:
+                    self._intervals.append(done.ready - self._latest.ready)
                 self._latest = done
                 self.encoded += 1
                 self._cond.notify_all()
@@ -85,12 +91,37 @@ class CameraEncoder(Generic[T]):
             self._check()
             return self._latest
 
+    def ready_interval(self) -> float | None:
+        """The median interval (s) between successive features becoming ready, over the last
+        few: the camera's frame period, or the encoder's own where it is slower and skips
+        frames. None before three features."""
+        with self._cond:
+            if len(self._intervals) < 2:
+                return None
+            return float(sorted(self._intervals)[len(self._intervals) // 2])
+
+    def timing(self) -> tuple[float, float] | None:
+        """When the newest features became ready (time.monotonic()) and :meth:`ready_interval`;
+        None before three features. Never raises: the encoder's failure is :meth:`latest`'s."""
+        interval = self.ready_interval()
+        with self._cond:
+            if interval is None or self._latest is None:
+                return None
+            return self._latest.ready, interval
+
     def wait_for(self, frame: Frame, timeout: float) -> Encoded[T] | None:
         """The features of ``frame`` or of one that arrived after it, waiting up to
         ``timeout`` s for them (None when they are not ready by then)."""
+        return self._wait(lambda e: e.frame.received >= frame.received, timeout)
 
+    def wait_newer(self, after: float, timeout: float) -> Encoded[T] | None:
+        """The features of a frame that arrived after ``after`` (time.monotonic()), waiting
+        up to ``timeout`` s for them (None when they are not ready by then)."""
+        return self._wait(lambda e: e.frame.received > after, timeout)
+
+    def _wait(self, wanted: Callable[[Encoded[T]], bool], timeout: float) -> Encoded[T] | None:
         def ready() -> bool:
-            return self._latest is not None and self._latest.frame.received >= frame.received
+            return self._latest is not None and wanted(self._latest)
 
         with self._cond:
             self._cond.wait_for(lambda: self._error is not None or ready(), timeout)

@@ -5,7 +5,9 @@
 at the policy rate stored in the model's metadata, on the newest features of each camera,
 which its own thread encodes as each frame arrives (``civil.runtime.encoding``: the two
 cameras at once, and an encoder slower than a tick ages the features instead of delaying
-the tick). Anything unsafe raises
+the tick). The ticks' phase follows the static camera's features (a few milliseconds
+after they are ready; ``LoopConfig.phase_step_periods``), so the target is set on a frame
+about one encoding old, not at a random phase to the camera. Anything unsafe raises
 :class:`SafetyStop`; the caller stops the arm under the jerk limits and exits non-zero.
 """
 
@@ -47,6 +49,14 @@ class LoopConfig:
     # The controller thread stops the arm when the policy set no target for this many
     # policy periods (a tick that hangs), whatever the loop does.
     action_timeout_periods: float = 3.0
+    # The ticks keep the policy's period, their phase follows the static camera's features:
+    # each tick moves by at most this share of a period toward falling ``feature_lag_s``
+    # after new features are ready (0: a fixed phase, wherever the loop started, and no
+    # wait), and a tick that finds no static features newer than its last tick's waits up to
+    # ``feature_wait_periods`` of a period for them (features a little late, not a period).
+    phase_step_periods: float = 0.1
+    feature_lag_s: float = 0.004
+    feature_wait_periods: float = 0.3
 
     def __post_init__(self) -> None:
         for name in ("max_episode_s", "stale_periods", "ready_timeout_s", "action_timeout_periods"):
@@ -54,6 +64,29 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{name} must be positive, got {getattr(self, name)}")
         if self.miss_streak < 1:
             raise ValueError(f"LoopConfig.miss_streak must be >= 1, got {self.miss_streak}")
+        if not 0 <= self.phase_step_periods <= 0.5:
+            raise ValueError(
+                f"LoopConfig.phase_step_periods must be in [0, 0.5], got {self.phase_step_periods}"
+            )
+        for name in ("feature_lag_s", "feature_wait_periods"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"LoopConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.feature_wait_periods >= 0.5:
+            raise ValueError(
+                f"LoopConfig.feature_wait_periods must be below 0.5, got {self.feature_wait_periods}"
+            )
+
+
+def phase_correction(
+    tick_at: float, ready: float, interval: float, lag: float, max_step: float
+) -> float:
+    """How much earlier (s; negative: later) to tick than ``tick_at`` to fall ``lag`` after
+    features expected ready every ``interval`` s from ``ready``: toward the nearer of the
+    two such instants around it, by at most ``max_step``."""
+    d = (tick_at - ready - lag) % interval
+    if d >= interval / 2:
+        d -= interval
+    return float(np.clip(d, -max_step, max_step))
 
 
 @dataclass
@@ -249,6 +282,32 @@ class PolicyLoop:
             raise SafetyStop("model_nan", str(exc)) from None
         return out[0], out[1]
 
+    def _phase_shift(self, tick_at: float) -> float:
+        """How much earlier than ``tick_at`` the next tick goes (s): see
+        :attr:`LoopConfig.phase_step_periods`."""
+        timing = self.encoders[0].timing()
+        if timing is None or self.config.phase_step_periods == 0:
+            return 0.0
+        shift = phase_correction(
+            tick_at,
+            *timing,
+            self.config.feature_lag_s,
+            self.config.phase_step_periods * self.period,
+        )
+        self.stats.add_stage("phase_shift", shift * 1e3)
+        return shift
+
+    def _wait_for_static_features(self, used: float, now: float) -> float:
+        """Up to :attr:`LoopConfig.feature_wait_periods` of a period for static features of
+        a frame newer than the last tick's (arrived at ``used``); the time after it."""
+        try:
+            self.encoders[0].wait_newer(used, self.config.feature_wait_periods * self.period)
+        except ModelOutputError:
+            return now  # raised again where the tick reads the features
+        after = time.monotonic()
+        self.stats.add_stage("feature_wait", (after - now) * 1e3)
+        return after
+
     def _episode(self, episode: int) -> EpisodeOutcome:
         self.policy.reset()
         used = {"static": float("-inf"), "ego": float("-inf")}  # arrival of the frames used
@@ -264,6 +323,8 @@ class PolicyLoop:
             self.stats.jitter_ms.append(abs(now - scheduled) * 1e3)
             self._check_alive()
             self._check_controller()
+            if steps > 0 and self.config.phase_step_periods > 0:
+                now = self._wait_for_static_features(used["static"], now)
             # observe
             state = self._state(now)
             frames = {name: self._frame(name, now) for name in ("static", "ego")}
@@ -335,7 +396,7 @@ class PolicyLoop:
                 break
             if now - start >= self.config.max_episode_s:
                 break
-            scheduled += self.period
+            scheduled += self.period - self._phase_shift(scheduled + self.period)
             delay = scheduled - time.monotonic()
             if delay > 0:
                 self.stop_requested.wait(delay)

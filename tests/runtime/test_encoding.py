@@ -14,6 +14,7 @@ import pytest
 from civil.runtime.app import SHIPPED_MODEL
 from civil.runtime.cameras import OpenCVCamera, ZenohCamera
 from civil.runtime.encoding import CameraEncoder
+from civil.runtime.loop import LoopConfig, phase_correction
 from civil.runtime.policy import ModelOutputError, PolicyRunner
 from civil.runtime.transport import open_client_session
 
@@ -57,6 +58,64 @@ def test_each_frame_is_encoded_once_as_it_arrives(zenoh_cameras) -> None:
     finally:
         static.close()
         ego.close()
+
+
+def test_the_ready_interval_is_the_cameras_period_and_the_timing_never_raises(
+    zenoh_cameras,
+) -> None:
+    """The mini driver's cameras run at 10 Hz: successive features come 0.1 s apart."""
+    runner = PolicyRunner(SHIPPED_MODEL)
+    calls = []
+
+    def nan_after_twelve(rgb: np.ndarray):
+        calls.append(1)
+        if len(calls) > 12:
+            raise ModelOutputError("static encoder returned NaN or inf")
+        return runner.encode_static(rgb)
+
+    enc = CameraEncoder(zenoh_cameras["static"], nan_after_twelve)
+    try:
+        assert enc.ready_interval() is None and enc.timing() is None
+        deadline = time.monotonic() + 5.0
+        while len(calls) < 12 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.05)
+        interval = enc.ready_interval()
+        assert interval is not None and 0.08 < interval < 0.12, interval
+        timing = enc.timing()
+        assert timing is not None
+        # timing() gives the newest features' readiness, also after the encoder failed
+        # (latest() raises that failure)
+        time.sleep(0.2)
+        with pytest.raises(ModelOutputError):
+            enc.latest()
+        assert enc.timing() == timing
+    finally:
+        enc.close()
+
+
+def test_a_tick_moves_toward_falling_just_after_the_features() -> None:
+    period, step, lag = 0.1, 0.01, 0.004
+    # 30 ms after features ready: 10 ms earlier (at most a step), 26 ms once within reach
+    assert phase_correction(1.030, 0.0, 0.1, lag, step) == pytest.approx(step)
+    assert phase_correction(1.030, 0.0, 0.1, lag, 0.05) == pytest.approx(0.026)
+    # 20 ms before the next features (80 ms after the last): later, not a period earlier
+    assert phase_correction(1.080, 0.0, 0.1, lag, step) == pytest.approx(-step)
+    assert phase_correction(1.080, 0.0, 0.1, lag, 0.05) == pytest.approx(-0.024)
+    # on phase: nothing moves, whichever of the readies is meant
+    assert phase_correction(5.004, 0.0, 0.1, lag, step) == pytest.approx(0.0, abs=1e-9)
+    assert phase_correction(5.004, 4.9, 0.1, lag, step) == pytest.approx(0.0, abs=1e-9)
+    # a 30 Hz camera: the nearest of its readies, within half its period
+    assert abs(phase_correction(1.0, 0.0, 1 / 30, lag, step)) <= 1 / 60
+    # repeated, the phase converges: ticks end `lag` after the features
+    tick = 0.0493
+    for _ in range(20):
+        tick += period - phase_correction(tick + period, 0.0, 0.1, lag, step)
+    assert (tick - lag + 0.05) % 0.1 - 0.05 == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="phase_step_periods"):
+        LoopConfig(phase_step_periods=0.6)
+    with pytest.raises(ValueError, match="feature_lag_s"):
+        LoopConfig(feature_lag_s=-0.001)
 
 
 def test_wait_for_a_newer_frame_times_out_with_none_when_none_comes(zenoh_cameras) -> None:
