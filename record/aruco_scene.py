@@ -100,15 +100,16 @@ class ArucoAnnotator:
         ego_dets = detect_markers(ego, cal.ego.K, cal.ego.dist, config)
         b = np.full((len(self.marked), 6), np.nan, np.float32)
         world: dict[str, np.ndarray] = {}  # name -> world_from_object
-        for i, cube in enumerate(cal.cubes):
-            pose = _pose(static_dets, cube)
+        for i, (cube, pose) in enumerate(
+            zip(cal.cubes, self._cube_poses(static_dets), strict=True)
+        ):
             if pose is not None:
                 b[i] = np.concatenate([pose[:3, 3], cv2.Rodrigues(pose[:3, :3])[0].ravel()])
                 world[cube.name] = cal.static.pose @ pose
                 continue
-            pose = _pose(ego_dets, cube)
-            if pose is not None:
-                world[cube.name] = ego_pose @ pose
+            seen_by_hand = _pose(ego_dets, cube)
+            if seen_by_hand is not None:
+                world[cube.name] = ego_pose @ seen_by_hand
         cubes = {c.name: c for c in cal.cubes}
         static_boxes = self._boxes(world, cubes, cal.static, cal.static.pose)
         ego_boxes = self._boxes(world, cubes, cal.ego, ego_pose)
@@ -123,6 +124,22 @@ class ArucoAnnotator:
             ego_mask=mask_from_boxes((cal.ego.height, cal.ego.width), ego_boxes[keep]),
             ego_pose=ego_pose.astype(np.float32),
         )
+
+    def static_markers(self, static: np.ndarray) -> np.ndarray:
+        """(cubes, 3): each marker cube's position in the static camera's frame (m) as the
+        camera sees it now, NaN where unseen: what the live view shows while recording."""
+        cal = self.calibration
+        dets = detect_markers(static, cal.static.K, cal.static.dist, cal.markers)
+        out = np.full((len(cal.cubes), 3), np.nan)
+        for i, pose in enumerate(self._cube_poses(dets)):
+            if pose is not None:
+                out[i] = pose[:3, 3]
+        return out
+
+    def _cube_poses(self, detections: list) -> list[np.ndarray | None]:
+        """camera_from_object of each marker cube in file order; None where none of its
+        faces is in ``detections``."""
+        return [_pose(detections, cube) for cube in self.calibration.cubes]
 
     def _boxes(
         self,

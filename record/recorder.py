@@ -426,11 +426,16 @@ class Recorder:
         self, take: _Take, frame: _Frame, u: np.ndarray, inp: TeleopInput | None
     ) -> None:
         """One recorded step in the live view: the frames, the measured arm, the teleop's
-        joint velocity target and the controller's smoothed command."""
+        joint velocity target and the controller's smoothed command; in a real scene the
+        marker cubes the static camera sees, where it sees them."""
         if self._telemetry is None or not self._telemetry.enabled:
             return
         c = self._controller
         state = frame.state
+        markers = np.zeros((0, 3))
+        if self._aruco is not None:
+            markers = self._aruco.static_markers(frame.images["static"])
+            markers = markers[np.isfinite(markers[:, 0])]
         self._telemetry.put(
             Tick(
                 time=time.monotonic() - self._t0,
@@ -440,7 +445,8 @@ class Recorder:
                 target=u[:N_JOINTS],
                 commanded=c.velocity if c is not None else state.dq,
                 gripper_command=float(inp.gripper) if inp is not None else float("nan"),
-                markers_cam=np.zeros((0, 3)),
+                markers_cam=markers,
+                markers_label="detected",
                 static_image=frame.images["static"],
                 ego_image=frame.images["ego"],
                 episode_tick=len(take.frames),

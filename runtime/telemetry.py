@@ -138,6 +138,7 @@ class Tick:
     commanded: np.ndarray  # (7,) rad/s, the smoothed stream's latest
     gripper_command: float
     markers_cam: np.ndarray  # (n, 3) predicted marker positions in the static camera frame, m
+    markers_label: str = "predicted"  # what they are: "detected" while recording a real scene
     latency_ms: dict[str, float] = field(default_factory=dict)
     deadline_missed: bool = False
     static_image: np.ndarray | None = None  # only when a new frame arrived
@@ -599,7 +600,7 @@ class Telemetry:
                     t.markers_cam,
                     radii=0.012,
                     colors=[255, 0, 255],
-                    labels=["predicted"] * len(t.markers_cam),
+                    labels=[t.markers_label] * len(t.markers_cam),
                 ),
             )
         rec.log("robot/q", rr.Scalars(np.asarray(t.q[:7], np.float64)))

@@ -164,8 +164,57 @@ def test_annotator_reads_the_cube_in_the_camera_frame_and_inpaints_it(scene: dic
     assert x0 < u / w < x1 and y0 < v / w < y1
     assert a.static_mask[int(v / w), int(u / w)] == 1 and a.static_mask.mean() < 0.05
     np.testing.assert_allclose(a.ego_pose, flange_pose(q) @ FLANGE_FROM_EGO, atol=1e-6)
-    empty = annotator.frame(np.ascontiguousarray(render([], seed=3)[..., ::-1]), ego, q, ())
+    empty_rgb = np.ascontiguousarray(render([], seed=3)[..., ::-1])
+    empty = annotator.frame(empty_rgb, ego, q, ())
     assert np.isnan(empty.markers).all() and not empty.static_mask.any()
+    # The live view's markers while recording: the same position, NaN on the empty scene.
+    live = annotator.static_markers(rgb)
+    np.testing.assert_allclose(live[0], a.markers[:3], atol=1e-9)
+    assert live.shape == (1, 3) and np.isnan(annotator.static_markers(empty_rgb)).all()
+
+
+# Barrel distortion of a wide lens, OpenCV's (k1, k2, p1, p2, k3).
+WIDE_LENS = np.array([-0.28, 0.09, 0.001, -0.0005, 0.0])
+
+
+def distorted(rgb: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """What a camera with ``K`` and these distortion coefficients records of the ideal
+    (pinhole) image ``rgb``: each recorded pixel samples the ideal image where its ray,
+    undistorted, lands."""
+    h, w = rgb.shape[:2]
+    grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1).reshape(-1, 1, 2)
+    ideal = cv2.undistortPoints(grid.astype(np.float64), K, dist, P=K).reshape(h, w, 2)
+    return cv2.remap(rgb, ideal[..., 0].astype(np.float32), ideal[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+
+
+def test_a_distorting_lens_reads_the_cube_where_it_is_with_its_coefficients(
+    tmp_path: Path,
+) -> None:
+    """The calibration's ``dist`` is what detection and pose use: the cube seen through a
+    wide lens, toward the image's corner (about (509, 340) px of 640x480), reads at its
+    true pose with the lens's coefficients (3.1 mm, 0.09 degrees measured) and far off
+    without them (74 mm, 2.4 degrees)."""
+    camera_from_cube = CAMERA_FROM_CUBE.copy()
+    camera_from_cube[:2, 3] += (0.18, 0.10)
+    squares = cube_squares(CUBE, camera_from_cube[:3, :3], camera_from_cube[:3, 3], MARKER_M)
+    rgb = distorted(np.ascontiguousarray(render(squares, seed=3)[..., ::-1]), WIDE_LENS)
+    doc = calibration_doc()
+    errors = {}
+    for name, dist in (("with", WIDE_LENS.tolist()), ("without", [0, 0, 0, 0, 0])):
+        doc["static"]["dist"] = dist
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(doc))
+        annotator = ArucoAnnotator(load_calibration(path), _not_grounded)
+        b = annotator.frame(rgb, cv2.resize(background(5), EGO[:2]), np.zeros(7), ()).markers
+        assert not np.isnan(b).any(), name
+        R = cv2.Rodrigues(b[3:].astype(np.float64))[0]
+        errors[name] = (
+            float(np.linalg.norm(b[:3] - camera_from_cube[:3, 3])),
+            _angle_deg(R, camera_from_cube[:3, :3]),
+        )
+    assert errors["with"][0] < POSITION_TOL_M and errors["with"][1] < ROTATION_TOL_DEG, errors
+    assert errors["without"][0] > 5 * POSITION_TOL_M, errors
 
 
 # ---------------------------------------------------------------- bad input
@@ -310,6 +359,8 @@ def test_recording_from_civil_franka_with_video_cameras_and_aruco_markers(
     cmd += ["--camera", f"static={scene['static']}", "--camera", f"ego={scene['ego']}"]
     cmd += ["--markers", "aruco", "--calibration", str(scene["calibration"])]
     cmd += ["--task", "pick", "--out", str(out), "--teleop", f"script:{script}", "--prompt", "ask"]
+    rrd = tmp_path / "live.rrd"
+    cmd += ["--rerun", f"save:{rrd}"]
     # A reset franky-sim did not finish within its bound (seen in CI rehearsals: a 2.70 s
     # move not done after 6 s of franky-sim's clock) is the driver refusing the scenario,
     # one line and no episode written, as it should; the recording is this test's subject, so
@@ -358,6 +409,14 @@ def test_recording_from_civil_franka_with_video_cameras_and_aruco_markers(
     shows_cube = np.array([np.abs(im[patch].astype(int) - empty).mean() > 15 for im in images])
     np.testing.assert_array_equal(shows_cube, seen)
     assert all(detect_markers(im, K) == [] for im in images)  # inpainted
+    # The live view showed the cube where the static camera saw it, labelled "detected".
+    from tests.runtime.test_telemetry import read_recording, row_values
+
+    live = read_recording(rrd)["/world/static_camera/markers"]
+    shown = row_values(live, "Points3D:positions", "Points3D:labels")
+    assert len(shown) >= 1 and all(label == "detected" for _, label in shown), shown
+    for position, _ in shown:
+        assert np.linalg.norm(np.asarray(position) - CAMERA_FROM_CUBE[:3, 3]) < POSITION_TOL_M
     assert masks[seen].any(axis=(1, 2)).all() and not masks[~seen].any()
     np.testing.assert_allclose(ego_pose[0], flange_pose(q[0]) @ FLANGE_FROM_EGO, atol=1e-5)
     z = [flange_pose(qi)[2, 3] for qi in q]
