@@ -3,7 +3,7 @@
     civil-record (--robot sim | --robot NAME --fci-ip HOST [--max-speed F] [--realtime M]
                   | --attach NAME) --task TASK --out FILE.hdf5 [--append]
                  [--markers sim|aruco --calibration FILE] [--camera static=SRC --camera ego=SRC]
-                 [--prompt TEXT|ask] --teleop keyboard|script:FILE|none
+                 [--prompt TEXT|ask] --teleop keyboard|gamepad[:N]|script:FILE|none
                  [--rerun spawn|serve|save:PATH|off]
 
 ``--robot sim`` starts a simulated Franka (civil-sim with its ground truth,
@@ -11,7 +11,8 @@
 starts civil-franka for the Franka at HOST as civil-run does (``civil.runtime.app
 .DriverProcess``); ``--attach NAME`` records from the driver of robot NAME already
 running. ``--teleop keyboard`` drives the grasp point from the terminal's keys,
-``script:FILE`` from a scripted input file (JSON lines, see
+``gamepad[:N]`` from a game controller (``civil.record.gamepad``: the sticks, triggers
+and buttons of any pad SDL has a mapping for), ``script:FILE`` from a scripted input file (JSON lines, see
 ``civil.record.teleop.ScriptTeleop``), ``none`` records kinesthetic teaching: nothing is
 commanded, the person moves the arm, and the keys only start and end episodes.
 
@@ -113,8 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--teleop",
         required=True,
-        metavar="keyboard|script:FILE|none",
-        help="the teleop device; none: kinesthetic teaching",
+        metavar="keyboard|gamepad[:N]|script:FILE|none",
+        help="the teleop device (gamepad: the first game controller SDL finds, or the N-th); "
+        "none: kinesthetic teaching",
     )
     p.add_argument("--split", default="train", choices=["train", "test"])
     p.add_argument("--seed", type=int, default=0, help="first scenario seed")
@@ -134,7 +136,16 @@ def open_device(spec: str) -> tuple[Teleop, str]:
         return KeyboardTeleop(), "keyboard"
     if spec.startswith("script:"):
         return ScriptTeleop.from_file(Path(spec.removeprefix("script:"))), "script"
-    raise TeleopError(f"--teleop must be keyboard, script:FILE or none, got {spec!r}")
+    if spec == "gamepad" or spec.startswith("gamepad:"):
+        index = spec.removeprefix("gamepad").removeprefix(":") or "0"
+        if not index.isdigit():
+            raise TeleopError(
+                f"--teleop gamepad:N takes the pad's number (0, 1, ...), got {spec!r}"
+            )
+        from civil.record.gamepad import GamepadTeleop  # noqa: PLC0415
+
+        return GamepadTeleop(int(index)), "gamepad"
+    raise TeleopError(f"--teleop must be keyboard, gamepad[:N], script:FILE or none, got {spec!r}")
 
 
 def settings_from(args: argparse.Namespace) -> tuple[RecordConfig, FrankaSettings | None]:
@@ -180,7 +191,7 @@ def settings_from(args: argparse.Namespace) -> tuple[RecordConfig, FrankaSetting
         append=args.append,
         prompt=None if ask else args.prompt,
         kinesthetic=args.teleop == "none",
-        teleop_name="script" if args.teleop.startswith("script:") else args.teleop,
+        teleop_name=args.teleop.split(":")[0],
         split=args.split,
         seed=args.seed,
         max_seconds=args.max_seconds,

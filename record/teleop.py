@@ -10,8 +10,7 @@ a gripper command and the episode keys pressed since the last step.
 
 ``poll`` returns None when the device sent nothing: the recorder then sends no target,
 and the controller ramps the arm to rest (a teleop that stops sending stops the arm).
-Gamepads and 3D mice are not here yet: pygame's joystick API needs an SDL display or
-event loop, and no SpaceMouse library was installed on this machine.
+Gamepads: ``civil.record.gamepad`` (pygame's SDL game controllers).
 """
 
 from __future__ import annotations
