@@ -9,7 +9,10 @@ eager for the same models.
 The encoders run on their own threads as frames arrive (``civil.runtime.encoding``): the
 tick is observe .. target set on the newest features; ``encode_static`` / ``encode_ego``
 are each encoder's time per frame, ``feature_age`` how old the static frame the tick's
-features came from is, and ``frame_to_target`` that frame's arrival to the target set.
+features came from is, and ``frame_to_target`` that frame's arrival to the target set;
+``feature_wait`` how long a tick waited for static features newer than its last tick's,
+``phase_shift`` how much earlier than one period after the last each tick was scheduled
+(the ticks' phase following the static features; ``civil.runtime.loop``).
 
 Each model runs ``civil-run --robot sim`` (a real simulated driver over Zenoh, cameras at
 10 Hz, the policy at the model's 10 Hz, Ruckig at 250 Hz) for back-to-back episodes until
@@ -234,6 +237,10 @@ def main() -> None:
         "feature_age_ms_p99",
         "frame_to_target_ms_p50",
         "frame_to_target_ms_p99",
+        "feature_wait_ms_p50",
+        "feature_wait_ms_p99",
+        "phase_shift_ms_p50",
+        "phase_shift_ms_p99",
         "policy_ms_p50",
         "policy_ms_p99",
         "publish_ms_p50",
