@@ -371,6 +371,8 @@ class Recorder:
         self.period = 1.0 / config.control_hz
         self.keys = Keys(config.robot)
         self._clock_ticks = 0
+        self._clock_s = 0.0
+        self._clock_at = time.monotonic()  # when the clock last advanced
         self._reset_seq = 0
         self._session = open_client_session(config.zenoh)
         self._controller: ArmController | None = None
@@ -503,8 +505,15 @@ class Recorder:
 
     @property
     def clock(self) -> float:
-        """The control clock (s): control steps taken; still while the robot resets."""
-        return self._clock_ticks * self.period
+        """The control clock (s): the time of the control steps taken, still while the
+        robot resets and an episode is written (while the recorder acts on a key)."""
+        return self._clock_s
+
+    def _tick_clock(self) -> None:
+        now = time.monotonic()
+        self._clock_s += now - self._clock_at
+        self._clock_at = now
+        self._clock_ticks += 1
 
     def run(self) -> RecordReport:
         self.say(
@@ -513,6 +522,7 @@ class Recorder:
             "Enter starts an episode"
         )
         take: _Take | None = None
+        self._clock_at = time.monotonic()
         try:
             while True:
                 inp = self._idle_step() if take is None else self._record_step(take)
@@ -521,6 +531,8 @@ class Recorder:
                     take, done = self._on_key(key, take)
                     if done:
                         return self.report
+                if keys:
+                    self._clock_at = time.monotonic()  # the clock stood still meanwhile
                 if self.device.finished and not keys:
                     if take is not None:
                         self._stop_arm()
@@ -532,7 +544,7 @@ class Recorder:
 
     def _idle_step(self) -> TeleopInput | None:
         time.sleep(self.period)
-        self._clock_ticks += 1
+        self._tick_clock()
         return self.device.poll(self.clock)
 
     def _record_step(self, take: _Take) -> TeleopInput | None:
@@ -549,7 +561,7 @@ class Recorder:
             raise RecordError(
                 f"no camera frame with ground truth for {FRAME_TIMEOUT_S:g} s: is the driver alive?"
             )
-        self._clock_ticks += 1
+        self._tick_clock()
         inp = self.device.poll(self.clock)
         if take.halted:
             return inp
@@ -612,8 +624,14 @@ class Recorder:
         if key is Key.START:
             return take, False
         self._stop_arm()
-        if key is Key.SAVE:
+        if key is Key.KEEP and take.scenario is None:
+            raise RecordError("the key 'keep' needs the simulator's success: save or discard")
+        if key is Key.SAVE or (key is Key.KEEP and take.success):
             self._save(take)
+            self._next_seed = max(self._next_seed, take.seed + 1)
+            return None, False
+        if key is Key.KEEP:
+            self._discard(take, "not a success")
             self._next_seed = max(self._next_seed, take.seed + 1)
             return None, False
         why = {Key.REDO: "redo", Key.QUIT: "quit"}.get(key, "discarded")

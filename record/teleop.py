@@ -47,6 +47,9 @@ class Key(enum.Enum):
     DISCARD = "discard"  # stop the arm, drop the episode
     REDO = "redo"  # drop the episode and record the same scenario again
     QUIT = "quit"  # end the session (an episode not saved is dropped)
+    # A scripted session's end of an episode (no key of a keyboard or pad): saved where the
+    # simulator says it succeeded, dropped where not; the next start takes the next scenario.
+    KEEP = "keep"
 
 
 @dataclass(frozen=True)
@@ -204,12 +207,16 @@ class ScriptTeleop:
 
     - ``"twist": [vx, vy, vz, wx, wy, wz]`` (m/s, rad/s, robot base frame) with an
       optional ``"gripper": 0 | 1``: held until the next twist or silence;
-    - ``"key": "start" | "save" | "discard" | "redo" | "quit"``;
+    - ``"key": "start" | "save" | "discard" | "redo" | "quit" | "keep"`` (``keep``: saved
+      if the simulator says the episode succeeded, dropped if not, the next start taking
+      the next scenario either way: what ``civil.record.script_expert`` ends episodes with);
     - ``"silent": true``: the device stops sending (until the next twist).
 
-    Times run on the recorder's control clock, which stands still while the robot
-    resets or an episode is written, so a script plays the same however long those
-    take. After its last line the device is finished (silent for good)."""
+    Times run on the recorder's control clock (seconds of control steps), which stands
+    still while the robot resets or an episode is written, so a script plays the same
+    however long those take. A start key ends what the last episode held: the device is
+    silent, the gripper open, until the next twist. After its last line the device is
+    finished (silent for good)."""
 
     events: list[ScriptEvent]
     _next: int = 0
@@ -235,6 +242,8 @@ class ScriptTeleop:
             self._next += 1
             if ev.key is not None:
                 keys.append(ev.key)
+            if ev.key is Key.START:  # a new episode holds nothing of the last one
+                self._twist, self._gripper = None, 0.0
             if ev.silent:
                 self._twist = None
             if ev.twist is not None:

@@ -215,6 +215,44 @@ def test_scripted_teleop_makes_a_dataset_that_checks_and_trains(sim: str, tmp_pa
     assert model.is_file()
 
 
+def test_a_human_style_script_keeps_its_successes_and_moves_on_past_its_failures(
+    sim: str, tmp_path: Path
+) -> None:
+    """civil.record.script_expert's pick with a steady hand (noise 0) lifts the block:
+    ``keep`` saves it; an episode that lifts nothing is dropped by ``keep``, and the next
+    start records the next scenario, not the dropped one again."""
+    from civil.record.script_expert import pick_script
+    from civil.sim_robot.tasks import sample_scenario
+    from civil.sim_robot.world import HOME_Q
+
+    expert = pick_script(
+        [sample_scenario("pick", "train", 0)], 0.0, np.random.default_rng(0), HOME_Q
+    )
+    assert expert[-1] == {"t": expert[-1]["t"], "key": "quit"}
+    t = expert[-1]["t"]
+    lines = [
+        *expert[:-1],
+        {"t": t + 0.2, "key": "start"},  # seed 1: nothing moves
+        {"t": t + 0.3, "twist": STILL, "gripper": 0},
+        {"t": t + 1.0, "key": "keep"},
+        {"t": t + 1.2, "key": "start"},  # seed 2, not seed 1 again
+        {"t": t + 1.5, "key": "quit"},
+    ]
+    out = tmp_path / "human.hdf5"
+    r = subprocess.run(
+        _record_cmd(sim, out, _script(tmp_path / "s.jsonl", lines)),
+        capture_output=True, text=True, env=ENV, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr[-3000:]
+    assert "seed 0, success yes" in r.stdout and "saved demo_0" in r.stdout, r.stdout
+    assert "not a success: episode of seed 1 dropped" in r.stdout, r.stdout
+    assert "recording: pick seed 2" in r.stdout, r.stdout
+    assert check(out) == []
+    with h5py.File(out) as f:
+        assert sorted(f["data"]) == ["demo_0"]
+        assert f["data/demo_0"].attrs["success"]
+
+
 def _read_until(fd: int, text: str, timeout: float, seen: list[str]) -> None:
     deadline = time.monotonic() + timeout
     while text not in "".join(seen):
