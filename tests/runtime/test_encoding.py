@@ -60,20 +60,26 @@ def test_each_frame_is_encoded_once_as_it_arrives(zenoh_cameras) -> None:
         ego.close()
 
 
+def _failing_after(n: int, calls: list[int]):
+    """The shipped static encoder, which fails as on a NaN from its (n+1)-th frame on;
+    each call appended to ``calls``."""
+    runner = PolicyRunner(SHIPPED_MODEL)
+
+    def encode(rgb: np.ndarray):
+        calls.append(1)
+        if len(calls) > n:
+            raise ModelOutputError("static encoder returned NaN or inf")
+        return runner.encode_static(rgb)
+
+    return encode
+
+
 def test_the_ready_interval_is_the_cameras_period_and_the_timing_never_raises(
     zenoh_cameras,
 ) -> None:
     """The mini driver's cameras run at 10 Hz: successive features come 0.1 s apart."""
-    runner = PolicyRunner(SHIPPED_MODEL)
-    calls = []
-
-    def nan_after_twelve(rgb: np.ndarray):
-        calls.append(1)
-        if len(calls) > 12:
-            raise ModelOutputError("static encoder returned NaN or inf")
-        return runner.encode_static(rgb)
-
-    enc = CameraEncoder(zenoh_cameras["static"], nan_after_twelve)
+    calls: list[int] = []
+    enc = CameraEncoder(zenoh_cameras["static"], _failing_after(12, calls))
     try:
         assert enc.ready_interval() is None and enc.timing() is None
         deadline = time.monotonic() + 5.0
@@ -133,16 +139,8 @@ def test_wait_for_a_newer_frame_times_out_with_none_when_none_comes(zenoh_camera
 
 
 def test_an_encoder_failure_is_raised_where_the_features_are_read(zenoh_cameras) -> None:
-    runner = PolicyRunner(SHIPPED_MODEL)
-    calls = []
-
-    def nan_after_two(rgb: np.ndarray):
-        calls.append(1)
-        if len(calls) > 2:
-            raise ModelOutputError("static encoder returned NaN or inf")
-        return runner.encode_static(rgb)
-
-    enc = CameraEncoder(zenoh_cameras["static"], nan_after_two)
+    calls: list[int] = []
+    enc = CameraEncoder(zenoh_cameras["static"], _failing_after(2, calls))
     try:
         deadline = time.monotonic() + 5.0
         with pytest.raises(ModelOutputError, match="static encoder"):
