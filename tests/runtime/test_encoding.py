@@ -83,18 +83,19 @@ def test_the_ready_interval_is_the_cameras_period_and_the_timing_never_raises(
     try:
         assert enc.ready_interval() is None and enc.timing() is None
         deadline = time.monotonic() + 5.0
-        while len(calls) < 12 and time.monotonic() < deadline:
+        while enc.encoded < 12 and time.monotonic() < deadline:  # all the encoder will give
             time.sleep(0.02)
-        time.sleep(0.05)
         interval = enc.ready_interval()
         assert interval is not None and 0.08 < interval < 0.12, interval
         timing = enc.timing()
         assert timing is not None
         # timing() gives the newest features' readiness, also after the encoder failed
-        # (latest() raises that failure)
-        time.sleep(0.2)
+        # (latest() raises that failure, on the frame after the twelfth)
+        deadline = time.monotonic() + 5.0
         with pytest.raises(ModelOutputError):
-            enc.latest()
+            while time.monotonic() < deadline:
+                enc.latest()
+                time.sleep(0.02)
         assert enc.timing() == timing
     finally:
         enc.close()
