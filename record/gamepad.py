@@ -91,8 +91,8 @@ class GamepadTeleop:
             joysticks = controller.get_count()
             self._quit()
             raise TeleopError(
-                f"--teleop gamepad:{index}: {len(found)} game controller(s) found "
-                f"({joysticks} joystick(s) in all): is the pad plugged in?"
+                f"--teleop gamepad{f':{index}' if index else ''}: {len(found)} game "
+                f"controller(s) found ({joysticks} joystick(s) in all): is the pad plugged in?"
             )
         self.pad = controller.Controller(found[index])
         self.name = self.pad.name

@@ -4,6 +4,7 @@ this machine, which has no pad, refusing the device in one line."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -13,6 +14,7 @@ import pytest
 from civil.record.gamepad import DEADZONE, GamepadMapping
 from civil.record.teleop import ANGULAR_SPEED, LINEAR_SPEED, Key, TeleopError
 
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # as civil.record.gamepad does
 pytest.importorskip("pygame", reason="pygame is not installed (civil[record])")
 
 
