@@ -8,12 +8,13 @@ the top of the blueprint's middle column (runtime/telemetry.py ``_send_blueprint
 the meshes it was 12-13 %; with the meshes missing (panda.urdf's ``package://`` paths
 unresolved) the view is an empty grid, 0.3 %, and a view still waiting for its transforms
 0.0 %. One render took 36 s on an idle 2-core machine, 56-89 s beside two trainings; the
-render script is bounded at 240 s (then it exits 2 and the test fails, never hangs).
+render script is asked to stop at 240 s.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -33,6 +34,14 @@ pytestmark = [
     pytest.mark.browser,
     pytest.mark.skipif(
         CHROMIUM is None, reason="Chromium is not installed (apt-get install chromium)"
+    ),
+    # In a CI rehearsal on an idle 2-core machine (2026-12-22) the Rerun web server and
+    # Chromium's renderer each ran a full core for 18 minutes on one render, past the
+    # script's own 240 s bound and the test's 300 s (the kill of the script left the
+    # pipes to its children open); 36-89 s otherwise. On request until that is fixed.
+    pytest.mark.skipif(
+        os.environ.get("CIVIL_BROWSER_TESTS") != "1",
+        reason="a render can run for many minutes on 2 cores: set CIVIL_BROWSER_TESTS=1",
     ),
 ]
 
