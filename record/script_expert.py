@@ -49,12 +49,6 @@ def _hand_yaw(q: np.ndarray) -> float:
     return math.atan2(rot[1, 0], rot[0, 0])
 
 
-def _grasp_yaw(object_yaw: float, current: float) -> float:
-    """The block's yaw modulo a quarter turn nearest ``current``."""
-    k = round((current - object_yaw) / (math.pi / 2))
-    return object_yaw + k * math.pi / 2
-
-
 class _Script:
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
@@ -95,13 +89,16 @@ def pick_script(
 ) -> list[dict]:
     """The JSON lines of a session over ``scenarios`` (civil.sim_robot.tasks.Scenario, pick),
     each episode from the home pose ``home_q``."""
+    from civil.sim_robot.expert import grasp_yaw, wrap_angle  # noqa: PLC0415
+
     s = _Script(rng)
     q = np.asarray(home_q, float)
     home, home_yaw = grasp_point(q), _hand_yaw(q)
     for sc in scenarios:
         block = next(o for o in sc.scene.objects if o.name == sc.target)
         aim = np.array([*block.position[:2], 0.0]) + np.append(rng.normal(0, noise_m, 2), 0.0)
-        yaw = _grasp_yaw(block.yaw, home_yaw) + rng.normal(0, YAW_NOISE_PER_M * noise_m)
+        turn = wrap_angle(grasp_yaw(block.yaw, home_yaw) - home_yaw)  # the nearer faces
+        yaw = home_yaw + turn + rng.normal(0, YAW_NOISE_PER_M * noise_m)
         grasp_z = GRASP_Z + rng.normal(0, noise_m / 3)
         above = np.array([aim[0], aim[1], ABOVE_Z])
         low = np.array([aim[0], aim[1], grasp_z])

@@ -33,13 +33,13 @@ class Waypoint:
     max_steps: int = 60  # give up on the waypoint after this many steps
 
 
-def _grasp_yaw(object_yaw: float, current_yaw: float) -> float:
+def grasp_yaw(object_yaw: float, current_yaw: float) -> float:
     """The object's yaw modulo a quarter turn, closest to the gripper's current yaw."""
     candidates = [object_yaw + k * math.pi / 2 for k in range(-4, 5)]
-    return min(candidates, key=lambda y: abs(_wrap(y - current_yaw)))
+    return min(candidates, key=lambda y: abs(wrap_angle(y - current_yaw)))
 
 
-def _wrap(a: float) -> float:
+def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
@@ -54,7 +54,7 @@ def plan(world: World, scenario: Scenario) -> list[Waypoint]:
     target, _ = world.object_pose(scenario.target)
     x, y = float(target[0]), float(target[1])
     if scenario.task == "pick":
-        yaw = _grasp_yaw(_yaw_of(world, scenario.target), yaw_now)
+        yaw = grasp_yaw(_yaw_of(world, scenario.target), yaw_now)
         return [
             Waypoint((x, y, 0.13), yaw, 0.0),
             Waypoint((x, y, 0.022), yaw, 0.0),
@@ -66,7 +66,7 @@ def plan(world: World, scenario: Scenario) -> list[Waypoint]:
             Waypoint((x, y, 0.12), yaw_now, 1.0),
             Waypoint((x, y, BUTTON_HEIGHT + 0.012), yaw_now, 1.0, wait_steps=100),
         ]
-    yaw = _grasp_yaw(_yaw_of(world, scenario.target), yaw_now)
+    yaw = grasp_yaw(_yaw_of(world, scenario.target), yaw_now)
     top = float(target[2]) + BLOCK / 2  # the target block's top face
     return [
         Waypoint((x, y, top + BLOCK / 2 + 0.08), yaw, 1.0),
@@ -100,7 +100,7 @@ class ScriptedExpert:
         goal = np.asarray(wp.position)
         err = goal - pos
         self.distance = float(np.linalg.norm(err))
-        yaw_err = _wrap(wp.yaw - yaw)
+        yaw_err = wrap_angle(wp.yaw - yaw)
         reached = self.distance < REACHED_M and abs(yaw_err) < REACHED_RAD
         self._steps_on += 1
         if (reached or self._steps_on > wp.max_steps) and not self.done:
