@@ -626,12 +626,11 @@ class Recorder:
         self._stop_arm()
         if key is Key.KEEP and take.scenario is None:
             raise RecordError("the key 'keep' needs the simulator's success: save or discard")
-        if key is Key.SAVE or (key is Key.KEEP and take.success):
-            self._save(take)
-            self._next_seed = max(self._next_seed, take.seed + 1)
-            return None, False
-        if key is Key.KEEP:
-            self._discard(take, "not a success")
+        if key in (Key.SAVE, Key.KEEP):
+            if key is Key.SAVE or take.success:
+                self._save(take)
+            else:
+                self._discard(take, "not a success")
             self._next_seed = max(self._next_seed, take.seed + 1)
             return None, False
         why = {Key.REDO: "redo", Key.QUIT: "quit"}.get(key, "discarded")
