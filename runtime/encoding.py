@@ -96,18 +96,22 @@ class CameraEncoder(Generic[T]):
         few: the camera's frame period, or the encoder's own where it is slower and skips
         frames. None before three features."""
         with self._cond:
-            if len(self._intervals) < 2:
-                return None
-            return float(sorted(self._intervals)[len(self._intervals) // 2])
+            return self._median_interval()
 
     def timing(self) -> tuple[float, float] | None:
         """When the newest features became ready (time.monotonic()) and :meth:`ready_interval`;
         None before three features. Never raises: the encoder's failure is :meth:`latest`'s."""
-        interval = self.ready_interval()
         with self._cond:
+            interval = self._median_interval()
             if interval is None or self._latest is None:
                 return None
             return self._latest.ready, interval
+
+    def _median_interval(self) -> float | None:
+        """Under the lock: :meth:`ready_interval`."""
+        if len(self._intervals) < 2:
+            return None
+        return float(sorted(self._intervals)[len(self._intervals) // 2])
 
     def wait_for(self, frame: Frame, timeout: float) -> Encoded[T] | None:
         """The features of ``frame`` or of one that arrived after it, waiting up to

@@ -285,8 +285,10 @@ class PolicyLoop:
     def _phase_shift(self, tick_at: float) -> float:
         """How much earlier than ``tick_at`` the next tick goes (s): see
         :attr:`LoopConfig.phase_step_periods`."""
+        if self.config.phase_step_periods == 0:
+            return 0.0
         timing = self.encoders[0].timing()
-        if timing is None or self.config.phase_step_periods == 0:
+        if timing is None:
             return 0.0
         shift = phase_correction(
             tick_at,
